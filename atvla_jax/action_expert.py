@@ -1,0 +1,71 @@
+"""The action expert: a DiT over [condition token, H noisy action tokens] predicting the flow velocity.
+
+Time enters only through adaLN (`time_conditioning`), computed once for all Euler steps; the slow
+tokens enter only through the per-layer SlowCache in the cross-attention; the condition token (state
+or tactile, chosen by the adaptive query switch) is token 0 of the sequence.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax.config import Config
+from atvla_jax.dit_block import N_MODULATIONS, dit_block, init_dit_block
+from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
+from atvla_jax.slow_cache import SlowCache
+
+
+def init_action_expert(key, cfg: Config) -> dict:
+    kt, km, kf, ki, kp, kb, ko = jax.random.split(key, 7)
+    d = cfg.expert_width
+    zero = 0.0 if cfg.adaln_zero else 1.0
+    return {
+        "time_mlp": init_mlp(kt, cfg.time_embed_dim, d, d),
+        "time_modulation": init_dense(km, d, (N_MODULATIONS, d), scale=zero),  # shared adaLN-single
+        "final_modulation": init_dense(kf, d, (2, d), scale=zero),
+        "action_in": init_dense(ki, cfg.action_dim, d),
+        "position": init_embedding(kp, 1 + cfg.chunk, d),
+        "blocks": jax.vmap(lambda k: init_dit_block(k, cfg))(jax.random.split(kb, cfg.expert_layers)),
+        "action_out": init_dense(ko, d, cfg.action_dim, scale=0.1),
+    }
+
+
+def time_conditioning(params: dict, t: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
+    """Flow times `t [N]` -> (block modulation `[N, 9, D]`, final modulation `[N, 2, D]`), f32."""
+    emb = mlp(params["time_mlp"], sinusoidal_embedding(t, cfg.time_embed_dim))
+    emb = jax.nn.silu(emb)
+    return dense(params["time_modulation"], emb), dense(params["final_modulation"], emb)
+
+
+def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.Array, final_mod: jax.Array,
+                  cache: SlowCache, cfg: Config, *, return_weights: bool = False):
+    """Predict the flow velocity.
+
+    cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
+    `[B or 1, 2, D]`, cache keys/values `[L, B, T, Hkv, Dh]`. Returns v `[B, H, A]` f32 (and cross-attention
+    weights `[L, B, Hq, 1+H, T]` if `return_weights`).
+    """
+    dtype = jnp.dtype(cfg.dtype)
+    x = jnp.concatenate([cond.astype(dtype)[:, None, :], dense(params["action_in"], x_t.astype(dtype))], axis=1)
+    x = x + params["position"].astype(dtype)  # [B, 1+H, D]
+    block_mod = block_mod.astype(dtype)
+
+    def layer(h, xs):
+        block, keys, values = xs
+        with jax.named_scope("dit_block"):
+            out = dit_block(block, h, block_mod, keys, values, cache.mask, return_weights=return_weights)
+        return out if return_weights else (out, None)
+
+    if cfg.scan_layers:
+        x, weights = jax.lax.scan(layer, x, (params["blocks"], cache.keys, cache.values))
+    else:
+        weights = []
+        for i in range(cfg.expert_layers):
+            xs = jax.tree.map(lambda a: a[i], (params["blocks"], cache.keys, cache.values))
+            x, w = layer(x, xs)
+            weights.append(w)
+        weights = jnp.stack(weights) if return_weights else None
+    shift, scale = final_mod[:, 0].astype(dtype), final_mod[:, 1].astype(dtype)
+    x = layer_norm({}, x[:, 1:]) * (1 + scale[:, None]) + shift[:, None]
+    v = dense(params["action_out"], x).astype(jnp.float32)
+    return (v, weights) if return_weights else v

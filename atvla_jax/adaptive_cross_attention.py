@@ -1,0 +1,38 @@
+"""Adaptive cross-attention (paper Sec. 3.2): the query switch, and cross-attention to the SlowCache.
+
+The slow tokens (image + text) are keys and values; the action expert's condition token is the query
+token. With the gate inactive it is the state token z_S, exactly as in the vanilla VLA; with the gate
+active it is the tactile token z_T. The switch is a per-sample select (`jnp.where`) on the token, so an
+inactive gate leaves every later operation identical to the vanilla computation.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax.attention import attend, init_attention, project_out, project_q
+from atvla_jax.config import Config
+
+
+def select_query_token(state_token: jax.Array, tactile_token: jax.Array | None, active: jax.Array | None,
+                       cfg: Config) -> jax.Array:
+    """The condition/query token `[B, D]`: z_T where `active [B]` (+ z_S if `keep_state_in_contact`), else z_S."""
+    if tactile_token is None:  # Ex0: no touch at all
+        return state_token
+    contact_token = tactile_token + state_token if cfg.keep_state_in_contact else tactile_token
+    return jnp.where(active[:, None], contact_token.astype(state_token.dtype), state_token)
+
+
+def init_cross_attention(key, cfg: Config) -> dict:
+    """Q and O only: keys and values come precomputed from the SlowCache."""
+    return init_attention(key, cfg.expert_width, cfg.expert_heads, cfg.expert_kv_heads, cfg.expert_head_dim,
+                          with_kv=False)
+
+
+def cross_attention(params: dict, x: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array):
+    """Expert tokens `x [B, S, D]` attend to one layer's cache (`[B, T, Hkv, Dh]`, mask `[B, T]`).
+
+    Returns `([B, S, D], weights [B, Hq, S, T])`.
+    """
+    out, weights = attend(project_q(params, x), keys.astype(x.dtype), values.astype(x.dtype), mask)
+    return project_out(params, out), weights

@@ -1,0 +1,182 @@
+"""Model configs: frozen dataclasses, static under jit; variants come from `dataclasses.replace`.
+
+`get(name, **overrides)` returns `sim_small`, `sim` or `go1`. The ablation variant (paper Table 3) is the
+single field `variant`; what it means (tactile format, how touch enters, dual-stream training) is read
+from `VARIANTS` through the properties `tactile_format`, `tactile_mode`, `uses_gate` and `dual_stream`,
+so `dataclasses.replace(cfg, variant="Ex5")` is always consistent.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
+
+
+class Variant(NamedTuple):
+    """One row of the paper's Table 3."""
+
+    tactile_mode: str  # "none": state token is always the query (vanilla VLA); "direct": tactile token
+    # always the query; "gated": the tactile gate switches the query per sample
+    tactile_format: str  # which `obs["tactile"][...]` the model reads (ignored for "none")
+    dual_stream: bool  # train with fast inputs k > 0 frames after the slow inputs
+
+
+VARIANTS = {
+    "Ex0": Variant("none", "force6d", False),  # vanilla VLA, no touch
+    "Ex1": Variant("direct", "force6d", False),
+    "Ex2": Variant("gated", "force6d", False),  # gate + adaptive cross-attention, no dual stream
+    "Ex3": Variant("gated", "force6d", True),  # ours
+    "Ex4": Variant("direct", "marker2d", False),
+    "Ex5": Variant("gated", "marker2d", True),
+    "Ex6": Variant("direct", "vt_image", False),
+    "Ex7": Variant("gated", "vt_image", True),
+}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Config:
+    """Everything that fixes shapes and compute of the AT-VLA policy."""
+
+    name: str = "custom"
+    variant: str = "Ex3"
+    # observation layout (docs/interfaces.md)
+    action_dim: int = 14
+    state_dim: int = 14
+    n_cameras: int = 3
+    image_size: int = 32  # H = W of every camera
+    n_pads: int = 4
+    n_markers: int = 63
+    vt_image_size: int = 16  # h = w of each visuo-tactile image
+    vocab_size: int = 512
+    max_text_tokens: int = 16  # instruction length L may be <= this
+    # vision tower (per camera, shared weights): patch embedding + optional ViT + projector to slow width
+    patch_size: int = 8
+    vit_layers: int = 0
+    vit_width: int = 128
+    vit_heads: int = 4
+    # slow-stream backbone (bidirectional over [image tokens, text tokens])
+    slow_layers: int = 2
+    slow_width: int = 128
+    slow_heads: int = 4
+    slow_kv_heads: int = 4
+    slow_head_dim: int = 32
+    mlp_ratio: float = 4.0
+    # action expert (DiT over [condition token, H noisy action tokens])
+    chunk: int = 16  # H
+    expert_layers: int = 4
+    expert_width: int = 128
+    expert_heads: int = 4
+    expert_kv_heads: int = 2
+    expert_head_dim: int = 32
+    time_embed_dim: int = 64
+    # tactile encoder / gate
+    tactile_hidden: int = 128
+    vt_patch: int = 4  # patch size of the vt_image encoder
+    gate_hidden: int = 64
+    gate_threshold: float = 0.5
+    keep_state_in_contact: bool = False  # False = the paper: the tactile token replaces the state token;
+    # True: the active query is tactile token + state token (keeps proprioception during contact)
+    train_switch: str = "label"  # what switches the query in `loss` for gated variants: "label" (teacher
+    # forcing with the contact label) or "gate" (the gate's own decision, as at inference)
+    # flow matching
+    flow_steps: int = 5
+    time_beta_a: float = 1.5
+    time_beta_b: float = 1.0
+    gate_loss_weight: float = 0.01  # lambda_1
+    # numerics / compute layout
+    dtype: str = "float32"  # compute dtype ("float32" | "bfloat16"); softmax, norms and the gate stay f32
+    adaln_zero: bool = True  # zero-init the adaLN gates (DiT adaLN-Zero); tests turn it off for random nets
+    scan_layers: bool = False  # lax.scan over expert layers (compile time) instead of unrolling (latency)
+    unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant={self.variant!r}: expected one of {sorted(VARIANTS)}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size={self.image_size} is not a multiple of patch_size={self.patch_size}")
+        if self.vt_image_size % self.vt_patch:
+            raise ValueError(f"vt_image_size={self.vt_image_size} is not a multiple of vt_patch={self.vt_patch}")
+        for heads, kv, what in ((self.slow_heads, self.slow_kv_heads, "slow"),
+                                (self.expert_heads, self.expert_kv_heads, "expert")):
+            if heads % kv:
+                raise ValueError(f"{what}_heads={heads} is not a multiple of {what}_kv_heads={kv}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype={self.dtype!r}: expected 'float32' or 'bfloat16'")
+        if self.train_switch not in ("label", "gate"):
+            raise ValueError(f"train_switch={self.train_switch!r}: expected 'label' or 'gate'")
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps={self.flow_steps} must be >= 1")
+
+    # --- what the variant means (paper Table 3) ---
+    @property
+    def tactile_mode(self) -> str:
+        return VARIANTS[self.variant].tactile_mode
+
+    @property
+    def tactile_format(self) -> str:
+        return VARIANTS[self.variant].tactile_format
+
+    @property
+    def uses_touch(self) -> bool:
+        return self.tactile_mode != "none"
+
+    @property
+    def uses_gate(self) -> bool:
+        return self.tactile_mode == "gated"
+
+    @property
+    def dual_stream(self) -> bool:
+        """Whether training samples the fast inputs k > 0 frames after the slow ones (train's job)."""
+        return VARIANTS[self.variant].dual_stream
+
+    # --- derived sizes ---
+    @property
+    def tokens_per_camera(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def n_image_tokens(self) -> int:
+        return self.n_cameras * self.tokens_per_camera
+
+    @property
+    def n_slow_tokens(self) -> int:
+        """T of the SlowCache for a full-length instruction."""
+        return self.n_image_tokens + self.max_text_tokens
+
+    def tactile_shape(self) -> tuple[int, ...]:
+        """Per-sample shape of `obs["tactile"][self.tactile_format]`."""
+        return {
+            "force6d": (self.n_pads, 6),
+            "marker2d": (self.n_pads, self.n_markers, 2),
+            "vt_image": (self.n_pads, self.vt_image_size, self.vt_image_size, 3),
+        }[self.tactile_format]
+
+
+CONFIGS = {
+    # trains on 2 CPU cores in minutes; fast stream sized for <= 10 ms at batch 1 on 2 CPU cores
+    "sim_small": Config(name="sim_small"),
+    # default GPU training config
+    "sim": Config(
+        name="sim", patch_size=4, slow_layers=6, slow_width=384, slow_heads=6, slow_kv_heads=6,
+        slow_head_dim=64, expert_layers=6, expert_width=384, expert_heads=6, expert_kv_heads=2,
+        expert_head_dim=64, time_embed_dim=128, tactile_hidden=256, gate_hidden=128,
+    ),
+    # GO-1-sized random weights for latency only: InternViT-300M-like tower (448 px, 256 tokens per camera:
+    # patch 28 stands in for patch 14 + 2x2 pixel shuffle), InternLM2-1.8B-like 24 x 2048 backbone,
+    # action expert 24 x 1024, 16 heads / 8 KV heads, head dim 64, chunk 30, 5 flow steps.
+    "go1": Config(
+        name="go1", image_size=448, patch_size=28, vit_layers=24, vit_width=1024, vit_heads=16,
+        vocab_size=92544, max_text_tokens=32, slow_layers=24, slow_width=2048, slow_heads=16,
+        slow_kv_heads=8, slow_head_dim=128, chunk=30, expert_layers=24, expert_width=1024,
+        expert_heads=16, expert_kv_heads=8, expert_head_dim=64, time_embed_dim=256,
+        tactile_hidden=512, gate_hidden=256, scan_layers=True,
+    ),
+}
+
+
+def get(name: str, **overrides) -> Config:
+    """The named config (`sim_small`, `sim`, `go1`), with field overrides (e.g. `variant="Ex5"`)."""
+    if name not in CONFIGS:
+        raise ValueError(f"config {name!r}: expected one of {sorted(CONFIGS)}")
+    return dataclasses.replace(CONFIGS[name], **overrides)

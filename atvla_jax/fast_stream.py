@@ -1,0 +1,69 @@
+"""Fast stream: state + touch -> condition token (query switch) -> Euler flow sampling of the action chunk.
+
+Reads the SlowCache and never recomputes slow-stream work. Everything that does not depend on the noisy
+actions (tokens, gate, the adaLN modulation of every Euler step) is computed once, before the loop.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax.action_expert import action_expert, time_conditioning
+from atvla_jax.adaptive_cross_attention import select_query_token
+from atvla_jax.config import Config
+from atvla_jax.flow_matching import euler_sample, time_grid
+from atvla_jax.slow_cache import SlowCache
+from atvla_jax.state_encoder import state_encoder
+from atvla_jax.tactile_encoder import tactile_encoder
+from atvla_jax.tactile_gate import gate_active, tactile_gate
+
+
+def fast_tokens(params: dict, obs_fast: dict, cfg: Config):
+    """State token, tactile token (or None) and contact logit (or None), each `[B, D]` / `[B]`."""
+    with jax.named_scope("state_encoder"):
+        state_token = state_encoder(params["state_encoder"], obs_fast["state"], cfg)
+    if not cfg.uses_touch:
+        return state_token, None, None
+    with jax.named_scope("tactile_encoder"):
+        tactile_token = tactile_encoder(params["tactile_encoder"], obs_fast["tactile"][cfg.tactile_format], cfg)
+    logit = None
+    if cfg.uses_gate:
+        with jax.named_scope("tactile_gate"):
+            logit = tactile_gate(params["tactile_gate"], tactile_token)
+    return state_token, tactile_token, logit
+
+
+def query_switch(state_token, tactile_token, logit, cfg: Config, active=None):
+    """Condition token `[B, D]` and gate probability `[B]` (1 for direct, 0 without touch).
+
+    `active [B]` overrides the gate's decision (training with the contact label); None uses the gate.
+    """
+    batch = state_token.shape[0]
+    if cfg.tactile_mode == "none":
+        return state_token, jnp.zeros((batch,), jnp.float32)
+    if cfg.tactile_mode == "direct":
+        prob = jnp.ones((batch,), jnp.float32)
+        active = jnp.ones((batch,), bool)
+    else:
+        prob = jax.nn.sigmoid(logit)
+        active = gate_active(logit, cfg) if active is None else active
+    return select_query_token(state_token, tactile_token, active, cfg), prob
+
+
+def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.Array, cfg: Config) -> jax.Array:
+    """Euler-integrate the expert's flow from `noise [B, H, A]` given the condition token `cond [B, D]`."""
+    block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)  # [N, 9, D], [N, 2, D]
+
+    def velocity(x, i):
+        return action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], cache, cfg)
+
+    return euler_sample(velocity, noise, cfg)
+
+
+def fast_stream(params: dict, cache: SlowCache, obs_fast: dict, key, cfg: Config):
+    """`{"state": [B, 14], "tactile": {fmt: [B, P, ...]}}` + SlowCache -> (actions `[B, H, 14]`, gate_prob `[B]`)."""
+    state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg)
+    cond, prob = query_switch(state_token, tactile_token, logit, cfg)
+    noise = jax.random.normal(key, (state_token.shape[0], cfg.chunk, cfg.action_dim), jnp.float32)
+    with jax.named_scope("flow_sampler"):
+        return sample_actions(params, cond, cache, noise, cfg), prob

@@ -1,0 +1,50 @@
+"""Flow matching (as openpi): x_t = t * noise + (1 - t) * a, target u = noise - a, t ~ Beta(1.5, 1);
+Euler sampling from t = 1 (pure noise) to t = 0 in `cfg.flow_steps` steps inside one loop.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax.config import Config
+
+
+def sample_time(key, batch: int, cfg: Config) -> jax.Array:
+    """`[B]` flow times from Beta(a, b) squeezed into [0.001, 1] (t = 0 is the clean action)."""
+    return jax.random.beta(key, cfg.time_beta_a, cfg.time_beta_b, (batch,)) * 0.999 + 0.001
+
+
+def interpolate(actions: jax.Array, noise: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`[B, H, A]` actions and noise, `[B]` times -> (x_t, target velocity u), both `[B, H, A]`."""
+    tt = t[:, None, None]
+    return tt * noise + (1.0 - tt) * actions, noise - actions
+
+
+def flow_matching_loss(v: jax.Array, u: jax.Array, action_mask: jax.Array) -> jax.Array:
+    """Masked mean squared velocity error: v, u `[B, H, A]`, mask `[B, H]` (0 past the episode end)."""
+    per_step = jnp.mean(jnp.square(v - u), axis=-1)  # [B, H]
+    mask = action_mask.astype(jnp.float32)
+    return jnp.sum(per_step * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def time_grid(cfg: Config) -> jax.Array:
+    """`[flow_steps]` the times at which the Euler sampler evaluates the velocity: 1, 1 - 1/N, ..., 1/N."""
+    return 1.0 - jnp.arange(cfg.flow_steps, dtype=jnp.float32) / cfg.flow_steps
+
+
+def euler_sample(velocity: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, cfg: Config) -> jax.Array:
+    """Integrate dx/dt = v from t = 1 to 0: `velocity(x [B, H, A], step i) -> [B, H, A]`, noise `[B, H, A]`."""
+    dt = -1.0 / cfg.flow_steps
+
+    def step(i, x):
+        with jax.named_scope("euler_step"):
+            return x + dt * velocity(x, i)
+
+    if cfg.unroll_steps:
+        x = noise
+        for i in range(cfg.flow_steps):
+            x = step(i, x)
+        return x
+    return jax.lax.fori_loop(0, cfg.flow_steps, step, noise)

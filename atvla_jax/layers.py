@@ -1,0 +1,60 @@
+"""Small building blocks shared by every part of the model: dense, norms, the MLP, embeddings."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def init_dense(key, d_in: int, d_out, *, bias: bool = True, scale: float = 1.0) -> dict:
+    """A dense layer `x @ w + b`; `d_out` may be a tuple (e.g. `(heads, head_dim)`)."""
+    out = (d_out,) if isinstance(d_out, int) else tuple(d_out)
+    params = {"w": jax.random.normal(key, (d_in, *out), jnp.float32) * (scale / d_in**0.5)}
+    if bias:
+        params["b"] = jnp.zeros(out, jnp.float32)
+    return params
+
+
+def dense(params: dict, x: jax.Array) -> jax.Array:
+    """`[..., d_in] -> [..., *d_out]` in the dtype of `x`."""
+    w = params["w"].astype(x.dtype)
+    y = jnp.tensordot(x, w, axes=1)
+    if "b" in params:
+        y = y + params["b"].astype(x.dtype)
+    return y
+
+
+def init_layer_norm(d: int, *, affine: bool = True) -> dict:
+    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)} if affine else {}
+
+
+def layer_norm(params: dict, x: jax.Array, eps: float = 1e-6) -> jax.Array:
+    """LayerNorm over the last axis, computed in f32, returned in the dtype of `x`."""
+    xf = x.astype(jnp.float32)
+    mean = xf.mean(-1, keepdims=True)
+    var = jnp.square(xf - mean).mean(-1, keepdims=True)
+    y = (xf - mean) * jax.lax.rsqrt(var + eps)
+    if params:
+        y = y * params["scale"] + params["bias"]
+    return y.astype(x.dtype)
+
+
+def init_mlp(key, d_in: int, d_hidden: int, d_out: int) -> dict:
+    k1, k2 = jax.random.split(key)
+    return {"fc1": init_dense(k1, d_in, d_hidden), "fc2": init_dense(k2, d_hidden, d_out)}
+
+
+def mlp(params: dict, x: jax.Array) -> jax.Array:
+    """Two-layer GELU MLP `[..., d_in] -> [..., d_out]`."""
+    return dense(params["fc2"], jax.nn.gelu(dense(params["fc1"], x), approximate=True))
+
+
+def init_embedding(key, n: int, d: int, scale: float = 0.02) -> jax.Array:
+    return jax.random.normal(key, (n, d), jnp.float32) * scale
+
+
+def sinusoidal_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:
+    """Flow time `t [...]` in [0, 1] -> `[..., dim]` sin/cos features (DiT's timestep embedding)."""
+    half = dim // 2
+    freqs = jnp.exp(-jnp.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    angles = (1000.0 * t.astype(jnp.float32))[..., None] * freqs  # t in [0, 1] -> DiT's [0, 1000] scale
+    return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)

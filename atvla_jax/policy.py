@@ -1,0 +1,177 @@
+"""The AT-VLA policy: init, the two separately jitted streams, the fused 1:1 path, the training loss,
+and the action expert's cross-attention maps (paper Fig. 3).
+
+    params = policy.init(key, cfg)
+    cache = policy.slow_stream(params, obs_slow, cfg)                  # jitted on its own
+    actions, gate_prob = policy.fast_stream(params, cache, obs_fast, key, cfg)   # jitted on its own
+    actions, gate_prob = policy.policy_apply(params, obs, key, cfg)    # fused; same actions
+    total, metrics = policy.loss(params, batch, key, cfg)              # pure; train jits its step
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax import observations
+from atvla_jax.action_expert import action_expert, init_action_expert, time_conditioning
+from atvla_jax.config import Config
+from atvla_jax.fast_stream import fast_stream as _fast_stream
+from atvla_jax.fast_stream import fast_tokens, query_switch
+from atvla_jax.flow_matching import flow_matching_loss, interpolate, sample_time, time_grid
+from atvla_jax.slow_cache import SlowCache, init_cache_projection
+from atvla_jax.slow_stream import init_slow_stream
+from atvla_jax.slow_stream import slow_stream as _slow_stream
+from atvla_jax.state_encoder import init_state_encoder
+from atvla_jax.tactile_encoder import init_tactile_encoder
+from atvla_jax.tactile_gate import gate_active, gate_loss
+from atvla_jax.tactile_gate import init_tactile_gate
+
+__all__ = ["SlowCache", "init", "slow_stream", "fast_stream", "policy_apply", "loss", "cross_attention_maps",
+           "image_attention", "cast_params", "param_counts"]
+
+
+def init(key, cfg: Config) -> dict:
+    """Random params (f32) as a nested dict; only the parts the variant uses are created."""
+    ks, kc, kst, ke, kt, kg = jax.random.split(key, 6)
+    params = {
+        "slow": init_slow_stream(ks, cfg),
+        "cache_projection": init_cache_projection(kc, cfg),
+        "state_encoder": init_state_encoder(kst, cfg),
+        "expert": init_action_expert(ke, cfg),
+    }
+    if cfg.uses_touch:
+        params["tactile_encoder"] = init_tactile_encoder(kt, cfg)
+    if cfg.uses_gate:
+        params["tactile_gate"] = init_tactile_gate(kg, cfg)
+    return params
+
+
+def cast_params(params: dict, dtype) -> dict:
+    """All floating leaves cast to `dtype` (e.g. bf16 weights for serving)."""
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
+
+
+def param_counts(params: dict) -> dict:
+    """Parameter counts: total, slow stream (incl. the SlowCache projections), action expert + fast encoders."""
+    count = lambda tree: sum(int(x.size) for x in jax.tree.leaves(tree))
+    slow = count(params["slow"]) + count(params["cache_projection"])
+    return {"total": count(params), "slow_stream": slow, "vision": count(params["slow"]["vision"]),
+            "fast_stream": count(params) - slow, "action_expert": count(params["expert"])}
+
+
+# ---- the two streams, each jitted on its own -------------------------------------------------------
+
+def _slow_impl(params, obs_slow, cfg):
+    observations.check_slow(obs_slow, cfg)
+    return _slow_stream(params, obs_slow, cfg)
+
+
+def _fast_impl(params, cache, obs_fast, key, cfg):
+    b = observations.check_fast(obs_fast, cfg)
+    observations.check_cache(cache, cfg, b)
+    return _fast_stream(params, cache, obs_fast, key, cfg)
+
+
+def _fused_impl(params, obs_slow, obs_fast, key, cfg):
+    b = observations.check_slow(obs_slow, cfg)
+    observations.check_fast(obs_fast, cfg, batch=b)
+    return _fast_stream(params, _slow_stream(params, obs_slow, cfg), obs_fast, key, cfg)
+
+
+slow_stream_jit = jax.jit(_slow_impl, static_argnames="cfg")
+fast_stream_jit = jax.jit(_fast_impl, static_argnames="cfg")
+policy_apply_jit = jax.jit(_fused_impl, static_argnames="cfg")
+
+
+def slow_stream(params: dict, obs: dict, cfg: Config) -> SlowCache:
+    """`{"images": [B, 3, H, W, 3], "instruction": [B, L]}` -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`)."""
+    return slow_stream_jit(params, observations.select_slow(obs), cfg=cfg)
+
+
+def fast_stream(params: dict, cache: SlowCache, obs: dict, key, cfg: Config):
+    """`{"state": [B, 14], "tactile": {fmt: ...}}` + cache -> (actions `[B, H, 14]`, gate_prob `[B]`)."""
+    return fast_stream_jit(params, cache, observations.select_fast(obs, cfg), key, cfg=cfg)
+
+
+def policy_apply(params: dict, obs: dict, key, cfg: Config):
+    """Fused 1:1 path: one dict with slow and fast fields -> (actions `[B, H, 14]`, gate_prob `[B]`)."""
+    return policy_apply_jit(params, observations.select_slow(obs), observations.select_fast(obs, cfg), key, cfg=cfg)
+
+
+# ---- training loss ------------------------------------------------------------------------------------
+
+def loss(params: dict, batch: dict, key, cfg: Config):
+    """L = L_a + lambda_1 * L_g on a batch (docs/interfaces.md): slow inputs at frame t, fast inputs,
+    target chunk, mask and contact label at frame t + k (the dual-stream offset is in the data).
+
+    Returns (scalar loss, metrics dict of scalars). Pure; call it inside your jitted train step.
+    """
+    batch = observations.select_batch(batch, cfg)
+    b = observations.check_batch(batch, cfg)
+    k_time, k_noise = jax.random.split(key)
+    cache = _slow_stream(params, batch["slow"], cfg)
+    state_token, tactile_token, logit = fast_tokens(params, batch["fast"], cfg)
+    contact = batch["contact"].astype(jnp.float32)
+    active = None
+    if cfg.uses_gate:
+        active = contact > 0.5 if cfg.train_switch == "label" else gate_active(logit, cfg)
+    cond, _ = query_switch(state_token, tactile_token, logit, cfg, active=active)
+
+    actions = batch["actions"].astype(jnp.float32)
+    t = sample_time(k_time, b, cfg)
+    noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
+    x_t, u = interpolate(actions, noise, t)
+    block_mod, final_mod = time_conditioning(params["expert"], t, cfg)  # [B, 9, D], [B, 2, D]
+    v = action_expert(params["expert"], cond, x_t, block_mod, final_mod, cache, cfg)
+    l_a = flow_matching_loss(v, u, batch["action_mask"])
+    metrics = {"action_loss": l_a}
+    total = l_a
+    if cfg.uses_gate:
+        l_g = gate_loss(logit, contact)
+        total = l_a + cfg.gate_loss_weight * l_g
+        metrics.update(gate_loss=l_g, gate_accuracy=jnp.mean(((logit > 0) == (contact > 0.5)).astype(jnp.float32)),
+                       gate_prob=jnp.mean(jax.nn.sigmoid(logit)))
+    metrics["loss"] = total
+    return total, metrics
+
+
+# ---- attention maps (paper Fig. 3) ------------------------------------------------------------------
+
+def _maps_impl(params, obs_slow, obs_fast, key, cfg):
+    b = observations.check_slow(obs_slow, cfg)
+    observations.check_fast(obs_fast, cfg, batch=b)
+    cache = _slow_stream(params, obs_slow, cfg)
+    state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg)
+    cond, prob = query_switch(state_token, tactile_token, logit, cfg)
+    block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)
+    noise = jax.random.normal(key, (b, cfg.chunk, cfg.action_dim), jnp.float32)
+
+    def step(x, i):
+        v, w = action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], cache, cfg,
+                             return_weights=True)
+        return x - v / cfg.flow_steps, w
+
+    actions, weights = jax.lax.scan(step, noise, jnp.arange(cfg.flow_steps))
+    return {"weights": weights.mean(0), "mask": cache.mask, "actions": actions, "gate_prob": prob}
+
+
+cross_attention_maps_jit = jax.jit(_maps_impl, static_argnames="cfg")
+
+
+def cross_attention_maps(params: dict, obs: dict, key, cfg: Config) -> dict:
+    """The action expert's cross-attention over the slow tokens, averaged over the Euler steps.
+
+    Returns {"weights": [L, B, Hq, 1+H, T] (query 0 is the condition token), "mask": [B, T],
+    "actions": [B, H, 14], "gate_prob": [B]}; T = image tokens (camera-major, row-major patches) + text.
+    """
+    return cross_attention_maps_jit(params, observations.select_slow(obs), observations.select_fast(obs, cfg), key,
+                                    cfg=cfg)
+
+
+def image_attention(weights: jax.Array, cfg: Config, query: int | None = 0) -> jax.Array:
+    """Fold `weights [L, B, Hq, S, T]` into per-camera heatmaps `[B, C, h, w]` (mean over layers and heads,
+    of query token `query` (0 = the condition token) or of all queries if None)."""
+    w = weights.mean(axis=(0, 2))  # [B, S, T]
+    w = w[:, query] if query is not None else w.mean(1)
+    g = cfg.image_size // cfg.patch_size
+    return w[:, : cfg.n_image_tokens].reshape(w.shape[0], cfg.n_cameras, g, g)

@@ -1,0 +1,17 @@
+"""State encoder: the proprioceptive state `[B, 14]` -> the state token z_S (the vanilla VLA's query)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax.config import Config
+from atvla_jax.layers import init_mlp, mlp
+
+
+def init_state_encoder(key, cfg: Config) -> dict:
+    return init_mlp(key, cfg.state_dim, cfg.expert_width, cfg.expert_width)
+
+
+def state_encoder(params: dict, state: jax.Array, cfg: Config) -> jax.Array:
+    """Normalized state `[B, state_dim]` -> state token `[B, D_expert]`."""
+    return mlp(params, state.astype(jnp.dtype(cfg.dtype)))

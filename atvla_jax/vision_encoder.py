@@ -1,0 +1,55 @@
+"""Vision encoder: patch embedding per camera, an optional ViT tower, projection, camera embeddings.
+
+Shared weights over cameras; which camera a token came from is told by a learned camera embedding.
+With `vit_layers == 0` (the sim configs) the patch embedding maps straight to the slow-stream width.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from atvla_jax.config import Config
+from atvla_jax.layers import dense, init_dense, init_embedding, init_layer_norm, init_mlp, layer_norm, mlp
+from atvla_jax.transformer_block import init_transformer_stack, transformer_stack
+
+
+def _tower_width(cfg: Config) -> int:
+    return cfg.vit_width if cfg.vit_layers else cfg.slow_width
+
+
+def init_vision_encoder(key, cfg: Config) -> dict:
+    kp, kpos, kcam, kvit, kproj = jax.random.split(key, 5)
+    p, d = cfg.patch_size, _tower_width(cfg)
+    params = {
+        "patch_embed": init_dense(kp, p * p * 3, d),
+        "position": init_embedding(kpos, cfg.tokens_per_camera, d),
+        "camera": init_embedding(kcam, cfg.n_cameras, cfg.slow_width),
+    }
+    if cfg.vit_layers:
+        params["vit"] = init_transformer_stack(kvit, cfg.vit_layers, d, cfg.vit_heads, cfg.vit_heads,
+                                               d // cfg.vit_heads, cfg.mlp_ratio)
+        params["vit_norm"] = init_layer_norm(d)
+        params["projector"] = init_mlp(kproj, d, cfg.slow_width, cfg.slow_width)
+    return params
+
+
+def patchify(images: jax.Array, patch: int) -> jax.Array:
+    """`[B, C, H, W, 3] -> [B, C, (H/p)*(W/p), p*p*3]` (row-major patches)."""
+    b, c, h, w, ch = images.shape
+    x = images.reshape(b, c, h // patch, patch, w // patch, patch, ch)
+    x = x.transpose(0, 1, 2, 4, 3, 5, 6)
+    return x.reshape(b, c, (h // patch) * (w // patch), patch * patch * ch)
+
+
+def vision_encoder(params: dict, images: jax.Array, cfg: Config) -> jax.Array:
+    """Camera images `[B, C, H, W, 3]` in [0, 1] -> image tokens `[B, C*N, slow_width]`."""
+    dtype = jnp.dtype(cfg.dtype)
+    b, c = images.shape[:2]
+    x = patchify(images.astype(dtype) * 2.0 - 1.0, cfg.patch_size)  # [B, C, N, p*p*3]
+    x = dense(params["patch_embed"], x) + params["position"].astype(dtype)  # [B, C, N, D]
+    if cfg.vit_layers:
+        n, d = x.shape[2:]
+        x = transformer_stack(params["vit"], x.reshape(b * c, n, d), None)
+        x = mlp(params["projector"], layer_norm(params["vit_norm"], x)).reshape(b, c, n, cfg.slow_width)
+    x = x + params["camera"].astype(dtype)[None, :, None, :]
+    return x.reshape(b, c * cfg.tokens_per_camera, cfg.slow_width)

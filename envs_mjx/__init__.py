@@ -1,0 +1,8 @@
+"""envs_mjx: the MuJoCo MJX simulation suite (dual floating grippers, touch, cameras, language).
+
+    env = envs_mjx.make("stamp")
+    state = jax.jit(env.reset)(key)
+    state = jax.jit(env.step)(state, action)   # action [14]; vmap both for batches
+"""
+from envs_mjx.env import CONTROL_DT, Env, EnvConfig, State, make  # noqa: F401
+from envs_mjx import tasks  # noqa: F401  (callable: `envs_mjx.tasks()` lists the task names)

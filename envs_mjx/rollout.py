@@ -1,0 +1,87 @@
+"""Batched rollouts: `jax.vmap` over envs x `lax.scan` over time, chunked to bounded memory."""
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from envs_mjx.env import Env
+
+
+def scripted_policy(env: Env, blind: bool = False):
+  """(init(state) -> cstate, act(cstate, state) -> (action, cstate)) of the task's controller.
+
+  Blind: the controller's touch input is its own nominal expectation instead of the sensor.
+  """
+  ctl = env.controller
+
+  def act(c, state):
+    touch = ctl.nominal_touch(c, state) if blind else state.obs["tactile"]["force6d"]
+    return ctl.act(c, state, touch)
+
+  return ctl.init, act
+
+
+def record_frame(state, action) -> dict:
+  """The per-frame record written to shards (observation before `action`, the action)."""
+  obs = state.obs
+  return {"images": obs["images"], "state": obs["state"], "action": action,
+          "force6d": obs["tactile"]["force6d"], "marker2d": obs["tactile"]["marker2d"],
+          "vt_image": obs["tactile"]["vt_image"], "contact": obs["contact"],
+          "stage": state.stage, "success": state.success}
+
+
+def episode(env: Env, key, blind: bool = False, record: Callable | None = record_frame,
+            horizon: int | None = None):
+  """One scripted episode (vmap it): (final State, per-frame records [T, ...] or None)."""
+  init, act = scripted_policy(env, blind)
+  state = env.reset(key)
+  c = init(state)
+
+  def body(carry, _):
+    state, c = carry
+    action, c = act(c, state)
+    frame = record(state, action) if record is not None else None
+    return (env.step(state, action), c), frame
+
+  (state, _), frames = jax.lax.scan(body, (state, c), None, length=horizon or env.horizon)
+  return state, frames
+
+
+@functools.lru_cache(maxsize=None)
+def batched_episode(env: Env, blind: bool, recorded: bool):
+  """A jitted `keys [n, 2] -> (final states, frames [n, T, ...])` for one env."""
+  rec = record_frame if recorded else None
+  return jax.jit(jax.vmap(lambda k: episode(env, k, blind, rec)))
+
+
+def episode_keys(seed: int, n: int):
+  """Per-episode keys: episode i's key depends only on (seed, i), never on the chunking."""
+  base = jax.random.PRNGKey(seed)
+  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+
+
+def run_chunked(env: Env, seed: int, episodes: int, chunk: int, blind: bool = False,
+                recorded: bool = False, on_chunk: Callable | None = None):
+  """Roll out `episodes` in chunks of `chunk` envs; calls on_chunk(start, states, frames).
+
+  Returns the per-episode final success flags [episodes, n_stages] (host numpy).
+  """
+  import numpy as np
+  fn = batched_episode(env, blind, recorded)
+  keys = episode_keys(seed, episodes)
+  out = []
+  for start in range(0, episodes, chunk):
+    k = keys[start:start + chunk]
+    n = k.shape[0]
+    if n < chunk:  # pad the last chunk so the compiled shape is reused
+      k = jnp.concatenate([k, jnp.repeat(k[-1:], chunk - n, 0)])
+    states, frames = fn(k)
+    if n < chunk:
+      states, frames = jax.tree.map(lambda x: x[:n], (states, frames))
+    if on_chunk is not None:
+      on_chunk(start, states, frames)
+    out.append(np.asarray(states.success))
+  return np.concatenate(out)

@@ -1,0 +1,153 @@
+"""The TaskSpec contract every task module implements (see envs_mjx/CONTRACT.md).
+
+A task is a frozen table of pure functions; the env (`envs_mjx.env.Env`) owns the robot, the
+physics loop, touch, cameras, language and the sub-stage bookkeeping. All task functions take the
+resolved `Handles` first (static ids; safe to close over) and must be pure and vmappable.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs_mjx import scene as scene_lib
+
+
+class Handles:
+  """Static name -> id lookups on the compiled MjModel, plus the default per-geom colours."""
+
+  def __init__(self, mj_model: mujoco.MjModel):
+    self.mj_model = mj_model
+    self.base_rgb = np.asarray(mj_model.geom_rgba[:, :3], np.float32)
+    self.pad_geoms = tuple(self.geom(n) for n in scene_lib.PAD_NAMES)
+    self.cameras = tuple(self.camera(n) for n in scene_lib.CAMERA_NAMES)
+
+  def _id(self, kind, name: str) -> int:
+    i = mujoco.mj_name2id(self.mj_model, kind, name)
+    if i < 0:
+      raise KeyError(f"no {kind.name[4:].lower()} named {name!r} in the scene")
+    return int(i)
+
+  def geom(self, name: str) -> int:
+    return self._id(mujoco.mjtObj.mjOBJ_GEOM, name)
+
+  def body(self, name: str) -> int:
+    return self._id(mujoco.mjtObj.mjOBJ_BODY, name)
+
+  def camera(self, name: str) -> int:
+    return self._id(mujoco.mjtObj.mjOBJ_CAMERA, name)
+
+  def joint(self, name: str) -> int:
+    return self._id(mujoco.mjtObj.mjOBJ_JOINT, name)
+
+  def qadr(self, joint: str) -> int:
+    """Start of the joint's slice of qpos (a free joint has 7 entries: xyz + wxyz quaternion)."""
+    return int(self.mj_model.jnt_qposadr[self.joint(joint)])
+
+  def dadr(self, joint: str) -> int:
+    """Start of the joint's slice of qvel."""
+    return int(self.mj_model.jnt_dofadr[self.joint(joint)])
+
+  def pair(self, geom1: str, geom2: str) -> int:
+    """Index of an explicit `<pair>` (for per-env pair_friction / pair_solref)."""
+    g1, g2 = self.geom(geom1), self.geom(geom2)
+    for i in range(self.mj_model.npair):
+      if {int(self.mj_model.pair_geom1[i]), int(self.mj_model.pair_geom2[i])} == {g1, g2}:
+        return i
+    raise KeyError(f"no contact pair {geom1!r} - {geom2!r}")
+
+
+class Controller(NamedTuple):
+  """A scripted finite-state controller and what it would feel in the nominal world.
+
+  `TaskSpec.controller(h)` builds one; the functions close over the Handles `h`.
+  init(state) -> cstate (pytree)
+  act(cstate, state, force6d [4, 6]) -> (action [14], cstate)
+      reads privileged sim state from `state` (data, params) to reach and grasp, and touch only
+      through `force6d` (the real reading, or `nominal_touch` for the blind twin).
+  nominal_touch(cstate, state) -> force6d [4, 6]
+      the reading the controller expects when every hidden parameter is at its nominal value,
+      computed from the controller's own commands; it must not read hidden parameters.
+  """
+
+  init: Callable[..., Any]
+  act: Callable[..., Any]
+  nominal_touch: Callable[..., Any]
+
+
+def _identity_apply(h, m, params):
+  return m
+
+
+def _no_task_state(h):
+  return {}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TaskSpec:
+  """One task. Required: name, stage_names, build, sample, init_qpos, stages, controller, sentences.
+
+  name: registry name.
+  stage_names: ordered sub-stages; the env makes them sticky and ordered.
+  contact_stage: index of the sub-stage touch decides (None for non-contact-rich tasks).
+  acting_pads: [4] pad mask for the contact label (left_a, left_b, right_a, right_b).
+  horizon: control steps per episode (0.04 s each).
+  sentences: every instruction of the task (`language.sentences`); params["instruction"] indexes it.
+  build(scene): add bodies, pairs, assets to the `SceneBuilder`.
+  sample(h, key) -> params: per-env episode parameters: poses, colours ("geom_rgb" [ngeom, 3]
+      optional), hidden physical parameters, "instruction" (int32). Arrays only.
+  apply(h, m, params) -> m: write per-env physical parameters into the MJX model (`m.replace`);
+      called inside reset and every step, so it must be cheap and pure.
+  init_qpos(h, params, qpos) -> qpos: place the task's objects (the grippers are already home).
+  init_task_state(h) -> dict: running quantities for stage checks (dwell counters, peak force).
+  stages(h, m, d, params, task_state) -> (done_now [n_stages] bool, task_state): instantaneous
+      sub-stage conditions from sim state; called once per control step after physics.
+  controller(h) -> Controller.
+  """
+
+  name: str
+  stage_names: tuple[str, ...]
+  sentences: tuple[str, ...]
+  build: Callable[..., None]
+  sample: Callable[..., dict]
+  init_qpos: Callable[..., jax.Array]
+  stages: Callable[..., Any]
+  controller: Callable[..., Controller]
+  apply: Callable[..., Any] = _identity_apply
+  init_task_state: Callable[..., dict] = _no_task_state
+  contact_stage: int | None = None
+  acting_pads: tuple[bool, bool, bool, bool] = (False, False, True, True)
+  horizon: int = 150
+
+
+# ---- helpers tasks share -------------------------------------------------------------------
+
+def set_free(qpos, adr: int, pos, yaw=0.0):
+  """Write a free joint's position and a yaw-only orientation into qpos at address `adr`."""
+  quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+  return qpos.at[adr:adr + 3].set(pos).at[adr + 3:adr + 7].set(quat)
+
+
+def uniform(key, lo, hi, shape=()):
+  return jax.random.uniform(key, shape, minval=jnp.asarray(lo, jnp.float32),
+                            maxval=jnp.asarray(hi, jnp.float32))
+
+
+def gripper_pose(h: Handles, d, arm: str):
+  """Measured [x, y, z, rx, ry, rz] of one gripper (its joint positions)."""
+  a = h.qadr(f"{arm}_x")
+  return d.qpos[a:a + 6]
+
+
+def step_towards(current, goal, max_step):
+  """Move `current` towards `goal` by at most `max_step` (per element): smooth scripted motion."""
+  return current + jnp.clip(goal - current, -max_step, max_step)
+
+
+def pad_normal(force6d):
+  """[4] magnitude of each pad's normal force."""
+  return jnp.linalg.norm(force6d[:, :3], axis=-1)

@@ -1,0 +1,46 @@
+"""Registry of tasks: each module defines `SPEC: envs_mjx.task.TaskSpec`."""
+from __future__ import annotations
+
+import importlib
+
+from envs_mjx.task import TaskSpec
+
+# Registry order = task_id in generated data.
+TASK_NAMES = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
+# Modules built by another helper; tolerated missing until they land (remove this set then).
+_OPTIONAL = {"wipe_vase", "unscrew_lid", "unzip_bag", "stamp", "open_drawer"}
+
+_REGISTRY: dict[str, TaskSpec] = {}
+for _name in TASK_NAMES:
+  try:
+    _REGISTRY[_name] = importlib.import_module(f"envs_mjx.tasks.{_name}").SPEC
+  except ModuleNotFoundError as e:
+    if _name not in _OPTIONAL or e.name != f"envs_mjx.tasks.{_name}":
+      raise
+
+
+def names() -> tuple[str, ...]:
+  """Registered task names, in task_id order."""
+  return tuple(n for n in TASK_NAMES if n in _REGISTRY)
+
+
+def get(name: str) -> TaskSpec:
+  if name not in _REGISTRY:
+    raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(names())}")
+  return _REGISTRY[name]
+
+
+def task_id(name: str) -> int:
+  return TASK_NAMES.index(name)
+
+
+class _CallableModule(type(importlib)):
+  """Lets `envs_mjx.tasks()` list the names while `envs_mjx.tasks` is also this package."""
+
+  def __call__(self) -> tuple[str, ...]:
+    return names()
+
+
+import sys as _sys  # noqa: E402
+
+_sys.modules[__name__].__class__ = _CallableModule

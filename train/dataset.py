@@ -1,0 +1,154 @@
+"""Demo dataset over the shards of `envs_mjx.generate`, with the dual-stream offset sampling.
+
+A sample takes the slow inputs (images, instruction) at frame t and the fast inputs (state, touch),
+the contact label and the target action chunk at frame t + k: k uniform in [0, h), h uniform in
+(1, H) per sample when the variant trains dual-stream (the paper's random h:1 ratio, Sec. 3.3),
+k = 0 otherwise. Chunk steps past the episode end repeat the last action and get action_mask 0.
+
+Host batches keep images and vt_image as uint8 (4x less to copy); `to_model_batch` turns them into
+the float32 layout of docs/interfaces.md on device, inside the jitted step.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+from typing import Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train.normalization import NormStats, compute_stats, normalize
+
+TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
+UINT8_FIELDS = ("images", "vt_image")
+INSPECTION_FIELDS = ("offset", "ratio", "episode", "frame")
+
+
+def sample_offsets(rng: np.random.Generator, n: int, chunk: int, dual_stream: bool):
+    """(h [n], k [n]) int32: h uniform in {2..H-1} and k uniform in {0..h-1}; h = 1, k = 0 if not dual."""
+    if not dual_stream or chunk < 3:  # (1, H) holds no integer for H <= 2
+        return np.ones(n, np.int32), np.zeros(n, np.int32)
+    h = rng.integers(2, chunk, size=n)
+    k = np.minimum((rng.random(n) * h).astype(np.int64), h - 1)
+    return h.astype(np.int32), k.astype(np.int32)
+
+
+def chunk_indices(fast_t: np.ndarray, length: np.ndarray, chunk: int):
+    """Frame indices [n, H] of the chunk starting at `fast_t`, clipped to the episode, and its mask."""
+    idx = fast_t[:, None] + np.arange(chunk)[None, :]
+    mask = idx < length[:, None]
+    return np.minimum(idx, length[:, None] - 1), mask.astype(np.float32)
+
+
+class DemoDataset:
+    """The episodes of the selected tasks, held in host memory (only the fields the model reads)."""
+
+    def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", with_images: bool = True):
+        with open(os.path.join(root, "manifest.json")) as f:
+            self.manifest = json.load(f)
+        self.root = root
+        all_tasks = list(self.manifest["tasks"])
+        self.tasks = list(tasks) if tasks else all_tasks
+        unknown = set(self.tasks) - set(all_tasks)
+        if unknown:
+            raise ValueError(f"tasks {sorted(unknown)} not in dataset {root} (has {all_tasks})")
+        if tactile_format is not None and tactile_format not in TACTILE_FORMATS:
+            raise ValueError(f"unknown tactile format {tactile_format!r}; choose from {TACTILE_FORMATS}")
+        self.tactile_format = tactile_format
+        fields = ["state", "action", "contact", "instruction", "task_id"] + (["images"] if with_images else [])
+        fields += [tactile_format] if tactile_format else []
+        parts = {k: [] for k in fields}
+        lengths = []
+        for shard in self.manifest["shards"]:
+            if shard["task"] not in self.tasks:
+                continue
+            with np.load(os.path.join(root, shard["file"])) as z:
+                for k in fields:
+                    parts[k].append(z[k])
+                n, horizon = z["action"].shape[:2]
+                lengths.append(z["length"] if "length" in z.files else np.full(n, horizon, np.int32))
+        if not lengths:
+            raise ValueError(f"no shards for tasks {self.tasks} in {root}")
+        self.data = {k: np.concatenate(v) for k, v in parts.items()}
+        self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
+        self.num_episodes, self.horizon = self.data["action"].shape[:2]
+        valid = np.arange(self.horizon)[None, :] < self.length[:, None]
+        self.stats = compute_stats(self.data["state"][valid], self.data["action"][valid])
+        # task-balanced sampling: pick a task uniformly, then one of its episodes
+        tid = self.data["task_id"]
+        self._episodes_by_task = [np.flatnonzero(tid == t) for t in np.unique(tid)]
+
+    def sample(self, rng: np.random.Generator, batch_size: int, chunk: int, dual_stream: bool,
+               stats: NormStats | None = None) -> dict:
+        """A host batch (numpy) in the training layout of docs/interfaces.md (images still uint8)."""
+        stats = self.stats if stats is None else stats
+        task = rng.integers(len(self._episodes_by_task), size=batch_size)
+        ep = np.array([rng.choice(self._episodes_by_task[t]) for t in task])
+        h, k = sample_offsets(rng, batch_size, chunk, dual_stream)
+        length = self.length[ep]
+        k = np.minimum(k, length - 1)
+        t = (rng.random(batch_size) * (length - k)).astype(np.int64)  # slow frame; t + k < length
+        fast_t = t + k
+        idx, mask = chunk_indices(fast_t, length, chunk)
+        d = self.data
+        slow = {"instruction": d["instruction"][ep].astype(np.int32)}
+        if "images" in d:
+            slow["images"] = d["images"][ep, t]
+        fast = {"state": normalize(d["state"][ep, fast_t], stats.state_mean, stats.state_std).astype(np.float32)}
+        if self.tactile_format:
+            fast["tactile"] = {self.tactile_format: d[self.tactile_format][ep, fast_t]}
+        actions = normalize(d["action"][ep[:, None], idx], stats.action_mean, stats.action_std)
+        return {
+            "slow": slow,
+            "fast": fast,
+            "actions": actions.astype(np.float32),
+            "action_mask": mask,
+            "contact": d["contact"][ep, fast_t].astype(np.float32),
+            # inspection fields (dropped by to_model_batch): k, h, episode index, fast frame t + k
+            "offset": k.astype(np.int32), "ratio": h.astype(np.int32),
+            "episode": ep.astype(np.int32), "frame": fast_t.astype(np.int32),
+        }
+
+
+def to_model_batch(batch: dict) -> dict:
+    """uint8 image fields -> float32 in [0, 1]; drops the inspection fields. Runs on device."""
+    def convert(path, x):
+        name = jax.tree_util.keystr(path[-1:], simple=True)
+        return x.astype(jnp.float32) / 255.0 if name in UINT8_FIELDS and x.dtype == jnp.uint8 else x
+    out = {k: v for k, v in batch.items() if k not in INSPECTION_FIELDS}
+    return jax.tree_util.tree_map_with_path(convert, out)
+
+
+def prefetch(make_batch, steps, put, size: int = 2) -> Iterator:
+    """Yield `put(make_batch(step))` for each step of `steps`, built by a daemon thread `size` ahead."""
+    q: queue.Queue = queue.Queue(maxsize=size)
+    stop = threading.Event()
+
+    def worker():
+        for step in steps:
+            try:
+                item = put(make_batch(step))
+            except BaseException as e:  # hand the error to the consumer instead of hanging it
+                item = e
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if stop.is_set():
+                return
+
+    thread = threading.Thread(target=worker, daemon=True)
+    thread.start()
+    try:
+        for _ in steps:
+            item = q.get()
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()

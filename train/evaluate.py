@@ -1,0 +1,143 @@
+"""Closed-loop evaluation in MJX: episodes vmapped, the whole episode one jitted lax.scan.
+
+Schedule inside the loop (paper Sec. 3.3-3.4). The policy "ticks" every `exec_steps` control steps
+(default 1: every control step, 25 Hz). At each tick the fast stream samples a fresh action chunk from
+the current state and touch, and the first `exec_steps` actions of that chunk are executed (receding
+horizon; the rest of the chunk is discarded). The slow stream (cameras + instruction -> SlowCache) is
+refreshed at a tick when the gate was inactive at the previous tick (1:1) or when the cache has served
+`slow_ratio` fast calls (3:1 while the gate is active). Only dual-stream variants (Ex3, Ex5, Ex7) run
+3:1; the others were trained 1:1 and run 1:1. Under vmap the refresh is a per-episode select, so the
+slow stream is computed every tick and the schedule decides which cache each episode reads: the
+behaviour is the paper's, the compute saving is only realised at batch 1 (serving).
+
+Touch at inference, one compiled rollout for all three (a traced keep probability):
+`with` = the sensor as is; `zeros` = touch replaced by zeros every step; `dropout` = each control
+step the whole touch reading is lost (zeroed) with probability `dropout_p`.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train import policy
+from train.normalization import NormStats, denormalize, normalize
+from train.wilson import wilson_interval
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    episodes: int = 16     # per task and touch mode
+    batch: int = 16        # episodes per jitted rollout call (the vmap width)
+    horizon: int = 0       # control steps per episode; 0 = the task's horizon
+    exec_steps: int = 1    # actions executed from each fresh chunk before the next fast-stream call
+    slow_ratio: int = 3    # fast calls per slow-stream call while the gate is active (dual-stream variants)
+    dropout_p: float = 0.5
+    seed: int = 1000
+
+
+def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
+    """{mode: keep probability}; a model without touch has a single mode."""
+    if not cfg.uses_touch:
+        return {"none": 1.0}
+    return {"with": 1.0, "zeros": 0.0, "dropout": 1.0 - ecfg.dropout_p}
+
+
+def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
+    """jit(params, keys [B], keep_prob) -> (reached [B, n_stages] bool, diagnostics {name: [B]})."""
+    horizon = ecfg.horizon or env.horizon
+    n_exec = max(1, min(ecfg.exec_steps, cfg.chunk))
+    ticks = max(1, horizon // n_exec)
+    ratio = ecfg.slow_ratio if (cfg.dual_stream and cfg.uses_gate) else 1
+    s_mean, s_std = jnp.asarray(stats.state_mean), jnp.asarray(stats.state_std)
+    a_mean, a_std = jnp.asarray(stats.action_mean), jnp.asarray(stats.action_std)
+
+    def slow_inputs(obs):
+        return {"images": obs["images"][None], "instruction": obs["instruction"][None]}
+
+    def fast_inputs(obs, keep):
+        inputs = {"state": normalize(obs["state"], s_mean, s_std)[None]}
+        if cfg.uses_touch:
+            fmt = cfg.tactile_format
+            inputs["tactile"] = {fmt: (obs["tactile"][fmt] * keep)[None]}
+        return inputs
+
+    def episode(params, key, keep_prob):
+        k_reset, key = jax.random.split(key)
+        s = env.reset(k_reset)
+        cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: policy.slow_stream(params, slow_inputs(s.obs), cfg)))
+        diag0 = {"gate_on": 0.0, "contact": 0.0, "gate_agrees": 0.0, "slow_calls": 0.0}
+        diag0 = {k: jnp.zeros((), jnp.float32) for k in diag0}
+
+        def tick(carry, _):
+            s, cache, since, gate_on, reached, diag, key = carry
+            key, k_fast, k_drop = jax.random.split(key, 3)
+            refresh = jnp.logical_or(~gate_on, since >= ratio)
+            cache = jax.lax.cond(refresh, lambda: policy.slow_stream(params, slow_inputs(s.obs), cfg), lambda: cache)
+            since = jnp.where(refresh, 1, since + 1)
+            keep = (jax.random.uniform(k_drop) < keep_prob).astype(jnp.float32)
+            actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep), k_fast, cfg)
+            chunk = denormalize(actions[0], a_mean, a_std)  # [H, 14] absolute targets
+            gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
+            diag = {**diag, "slow_calls": diag["slow_calls"] + refresh}
+
+            def control_step(inner, action):
+                s, reached, diag = inner
+                s = env.step(s, action)
+                contact = s.obs["contact"] > 0.5
+                diag = {**diag, "gate_on": diag["gate_on"] + gate_on, "contact": diag["contact"] + contact,
+                        "gate_agrees": diag["gate_agrees"] + (gate_on == contact)}
+                return (s, reached | s.success, diag), None
+
+            (s, reached, diag), _ = jax.lax.scan(control_step, (s, reached, diag), chunk[:n_exec])
+            return (s, cache, since, gate_on, reached, diag, key), None
+
+        carry = (s, cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), s.success, diag0, key)
+        (s, _, _, _, reached, diag, _), _ = jax.lax.scan(tick, carry, None, length=ticks)
+        steps = float(ticks * n_exec)
+        diag = {k: v / (ticks if k == "slow_calls" else steps) for k, v in diag.items()}
+        return reached, diag
+
+    return jax.jit(jax.vmap(episode, in_axes=(None, 0, None)))
+
+
+def stage_counts(reached: np.ndarray) -> np.ndarray:
+    """Successes per sub-stage [n_stages]: stage j counts when it and all earlier ones were reached."""
+    return np.cumprod(np.asarray(reached, bool), axis=1).sum(0).astype(int)
+
+
+def summarize(reached: np.ndarray, stage_names, diag: dict) -> dict:
+    n = int(reached.shape[0])
+    stages = []
+    for name, x in zip(stage_names, stage_counts(reached)):
+        lo, hi = wilson_interval(int(x), n)
+        stages.append({"name": name, "successes": int(x), "episodes": n, "rate": x / max(n, 1), "ci95": [lo, hi]})
+    return {"stages": stages, **{k: float(np.mean(v)) for k, v in diag.items()}}
+
+
+def episode_keys(seed: int, task_index: int, episodes: int, batch: int):
+    """Reset/policy keys per rollout call, identical across models and touch modes (paired comparison)."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), task_index)
+    keys = jax.random.split(base, episodes)
+    pad = (-episodes) % batch
+    keys = jnp.concatenate([keys, keys[:pad]]) if pad else keys
+    return [keys[i:i + batch] for i in range(0, keys.shape[0], batch)]
+
+
+def evaluate_task(rollout, params, env, task_index: int, ecfg: EvalConfig, modes: dict, progress=None) -> dict:
+    """{mode: summary} over `ecfg.episodes` episodes of one task (same episodes for every mode)."""
+    out = {}
+    for mode, keep in modes.items():
+        reached, diags = [], []
+        for keys in episode_keys(ecfg.seed, task_index, ecfg.episodes, ecfg.batch):
+            r, d = jax.device_get(rollout(params, keys, jnp.float32(keep)))
+            reached.append(r)
+            diags.append(d)
+            if progress is not None:
+                progress.update(keys.shape[0])
+        reached = np.concatenate(reached)[:ecfg.episodes]
+        diag = {k: np.concatenate([d[k] for d in diags])[:ecfg.episodes] for k in diags[0]}
+        out[mode] = summarize(reached, env.stage_names, diag)
+    return out

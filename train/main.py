@@ -1,0 +1,188 @@
+"""`python -m train.main`: demos -> pretrain -> fine-tune -> closed-loop eval, or one stage of it.
+
+    python -m train.main                       # the whole story at sim_small scale (CPU, <= 20 min)
+    python -m train.main demos    --run R      # scripted demos of the tasks (envs_mjx.generate)
+    python -m train.main pretrain --run R      # vanilla VLA (Ex0, no touch) on all demo tasks
+    python -m train.main finetune --run R --variant Ex3 --format force6d
+    python -m train.main eval     --run R --models finetune_Ex3 pretrain --eval-tasks stamp pick_place
+
+Run folder R: demos/, pretrain/, finetune_<variant>/, eval/ (eval.json, eval.md), timings.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
+STAGES = ("all", "demos", "pretrain", "finetune", "eval")
+
+# Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
+DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 16, "eval_tasks": ["stamp", "pick_place"],
+            "episodes": 16, "eval_batch": 16}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m train.main", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__.split("\n\n", 1)[1] if "\n\n" in __doc__ else __doc__)
+    p.add_argument("stage", nargs="?", default="all", choices=STAGES,
+                   help="which stage to run (default: all of them, in order; finished stages are reused)")
+    g = p.add_argument_group("run")
+    g.add_argument("--run", default=DEFAULTS["run"], help="run folder (default: %(default)s)")
+    g.add_argument("--config", default=DEFAULTS["config"], help="model config: sim_small | sim | go1 (default: %(default)s)")
+    g.add_argument("--devices", type=int, default=0, help="devices in the data-parallel mesh (0 = all local devices)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g = p.add_argument_group("demos")
+    g.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="tasks of the demos and of pretraining")
+    g.add_argument("--demo-episodes", type=int, default=DEFAULTS["demo_episodes"], help="scripted episodes per task")
+    g.add_argument("--demos", default=None, help="use this demo folder instead of RUN/demos")
+    g = p.add_argument_group("training")
+    g.add_argument("--pretrain-steps", type=int, default=None, help="default: the config's preset")
+    g.add_argument("--finetune-steps", type=int, default=None, help="default: the config's preset")
+    g.add_argument("--steps", type=int, default=None, help="steps of the single stage run (pretrain or finetune)")
+    g.add_argument("--batch", type=int, default=None, help="global batch size (default: the preset)")
+    g.add_argument("--lr", type=float, default=None)
+    g.add_argument("--variant", nargs="+", default=["Ex3"],
+                   help="fine-tune variant(s) of the paper's Table 3: Ex0 (vanilla) .. Ex7 (default: Ex3)")
+    g.add_argument("--format", default=None, choices=["force6d", "marker2d", "vt_image"],
+                   help="tactile format; picks the variant with the same components and this format (Ex3 -> Ex5/Ex7)")
+    g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
+    g.add_argument("--train-slow", action="store_true", help="fine-tune the slow stream too (default: frozen)")
+    g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain)")
+    g = p.add_argument_group("evaluation")
+    g.add_argument("--models", nargs="+", default=None,
+                   help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants + pretrain)")
+    g.add_argument("--eval-tasks", nargs="+", default=DEFAULTS["eval_tasks"], help="tasks evaluated closed loop")
+    g.add_argument("--episodes", type=int, default=DEFAULTS["episodes"], help="closed-loop episodes per task and touch mode")
+    g.add_argument("--eval-batch", type=int, default=DEFAULTS["eval_batch"], help="episodes per jitted rollout (vmap width)")
+    g.add_argument("--horizon", type=int, default=0, help="control steps per episode (0 = the task's horizon)")
+    g.add_argument("--exec-steps", type=int, default=1, help="actions executed from each fresh chunk (1 = re-plan every step)")
+    g.add_argument("--touch", nargs="+", default=None, choices=["with", "zeros", "dropout"],
+                   help="touch conditions at inference (default: all three)")
+    return p.parse_args(argv)
+
+
+class Timer:
+    """Wall time per stage, written to RUN/timings.json."""
+
+    def __init__(self, run: str):
+        self.path = os.path.join(run, "timings.json")
+        self.times = json.load(open(self.path)) if os.path.exists(self.path) else {}
+
+    def record(self, name: str, seconds: float) -> None:
+        self.times[name] = round(seconds, 1)
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        with open(self.path, "w") as f:
+            json.dump(self.times, f, indent=1)
+
+
+def demos_dir(args) -> str:
+    return args.demos or os.path.join(args.run, "demos")
+
+
+def stage_demos(args) -> str:
+    out = demos_dir(args)
+    if os.path.exists(os.path.join(out, "manifest.json")):
+        print(f"[demos] reusing {out}")
+        return out
+    from train.demos import generate
+    return generate(out, tasks=args.tasks, episodes=args.demo_episodes, seed=args.seed, image_size=_image_size(args))
+
+
+def _image_size(args) -> int:
+    from train import policy
+    return policy.make_config(args.config, "Ex0").image_size
+
+
+def _mesh(args):
+    from train import sharding
+    return sharding.make_mesh(args.devices)
+
+
+def _tcfg(args, stage: str, steps: int | None):
+    from train.config import preset
+    over = {k: v for k, v in (("steps", steps), ("batch_size", args.batch), ("lr", args.lr), ("seed", args.seed)) if v is not None}
+    if stage == "finetune" and args.train_slow:
+        over["freeze_slow"] = False
+    return preset(args.config, stage, **over)
+
+
+def stage_pretrain(args, mesh) -> str:
+    from train import policy
+    from train.dataset import DemoDataset
+    from train.trainer import train_stage
+    cfg = policy.make_config(args.config, "Ex0")
+    dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None)
+    out = os.path.join(args.run, "pretrain")
+    tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
+    print(f"[pretrain] {cfg.name} Ex0 on {len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
+          f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
+    train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain")
+    return out
+
+
+def stage_finetune(args, mesh) -> list[str]:
+    from train import policy
+    from train.dataset import DemoDataset
+    from train.trainer import load_policy, train_stage
+    init = load_policy(args.init or os.path.join(args.run, "pretrain"))
+    outs = []
+    for variant in args.variant:
+        cfg = policy.make_config(args.config, variant, args.format)
+        dataset = DemoDataset(demos_dir(args), tasks=args.finetune_tasks or args.tasks,
+                              tactile_format=cfg.tactile_format if cfg.uses_touch else None)
+        out = os.path.join(args.run, f"finetune_{cfg.variant}")
+        tcfg = _tcfg(args, "finetune", args.steps if args.stage == "finetune" else args.finetune_steps)
+        print(f"[finetune] {cfg.name} {cfg.variant} ({cfg.tactile_mode}, {cfg.tactile_format}, "
+              f"{'dual-stream' if cfg.dual_stream else '1:1'}) from {init.meta.get('step')} pretrain steps, "
+              f"{tcfg.steps} steps x {tcfg.batch_size}, slow stream {'frozen' if tcfg.freeze_slow else 'trained'} -> {out}")
+        train_stage(out, cfg, tcfg, dataset, mesh, init_from=init, progress=not args.no_progress, desc=f"finetune {cfg.variant}")
+        outs.append(out)
+    return outs
+
+
+def stage_eval(args, models: list[str] | None = None) -> list[dict]:
+    from train.closed_loop import evaluate_models
+    from train.evaluate import EvalConfig
+    from train import policy
+    if models is None:
+        models = args.models or ([f"finetune_{policy.make_config(args.config, v, args.format).variant}" for v in args.variant]
+                                 + ["pretrain"])
+    paths = [os.path.join(args.run, m) if os.path.exists(os.path.join(args.run, m)) else m for m in models]
+    ecfg = EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
+                      exec_steps=args.exec_steps, seed=1000 + args.seed)
+    return evaluate_models(paths, args.eval_tasks, ecfg, os.path.join(args.run, "eval"), touch=args.touch,
+                           progress=not args.no_progress)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    os.makedirs(args.run, exist_ok=True)
+    timer = Timer(args.run)
+    t_all = time.perf_counter()
+    mesh = None
+    for stage in (("demos", "pretrain", "finetune", "eval") if args.stage == "all" else (args.stage,)):
+        t0 = time.perf_counter()
+        if stage == "demos":
+            stage_demos(args)
+        elif stage == "pretrain":
+            stage_pretrain(args, mesh := mesh or _mesh(args))
+        elif stage == "finetune":
+            stage_finetune(args, mesh := mesh or _mesh(args))
+        else:
+            stage_eval(args)
+        timer.record(stage, time.perf_counter() - t0)
+        print(f"[{stage}] done in {time.perf_counter() - t0:.0f} s")
+    if args.stage == "all":
+        timer.record("all", time.perf_counter() - t_all)
+    print(f"[train.main] {args.stage}: {time.perf_counter() - t_all:.0f} s wall; timings in {timer.path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

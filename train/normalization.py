@@ -1,0 +1,43 @@
+"""Per-dimension normalization of state and action (zero mean, unit std), stats from the training data.
+
+Works on numpy and jax arrays alike; the stats travel with checkpoints as plain JSON lists.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+STD_FLOOR = 1e-2  # dims that never move (e.g. a fixed roll) would otherwise blow up to huge values
+
+
+class NormStats(NamedTuple):
+    state_mean: np.ndarray  # [14]
+    state_std: np.ndarray   # [14]
+    action_mean: np.ndarray  # [14]
+    action_std: np.ndarray   # [14]
+
+    def to_json(self) -> dict:
+        return {k: np.asarray(v, np.float64).tolist() for k, v in self._asdict().items()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "NormStats":
+        return cls(**{k: np.asarray(d[k], np.float32) for k in cls._fields})
+
+
+def compute_stats(state: np.ndarray, action: np.ndarray) -> NormStats:
+    """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only)."""
+    def moments(x):
+        x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+        return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
+    sm, ss = moments(state)
+    am, ast = moments(action)
+    return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast)
+
+
+def normalize(x, mean, std):
+    return (x - mean) / std
+
+
+def denormalize(x, mean, std):
+    return x * std + mean

@@ -1,0 +1,21 @@
+"""TrainState: everything a train step replaces (params, optimizer moments, step, rng key)."""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from train.optimizer import AdamWState, Optimizer
+
+
+class TrainState(NamedTuple):
+    params: Any
+    opt_state: AdamWState
+    step: jax.Array  # int32 [], number of optimizer steps taken
+    key: jax.Array   # uint32 [2] raw PRNG key, split once per step
+
+    @classmethod
+    def create(cls, params, optimizer: Optimizer, key) -> "TrainState":
+        return cls(params=params, opt_state=optimizer.init(params), step=jnp.zeros((), jnp.int32),
+                   key=jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key)

@@ -1,0 +1,105 @@
+"""One training stage end to end: state init (fresh, from pretrained, or resumed), the loop, checkpoints.
+
+Run-folder layout of a stage `OUT/`:
+  config.json      model config, train config, tasks, dataset
+  metrics.jsonl    one line per logged step (loss, action_loss, gate_*, lr, grad_norm, wall_s, samples_per_s)
+  ckpt/step_N/     arrays.npz + meta.json (checkpoint.py); meta.extra holds model_config, train_config,
+                   norm_stats, tokenizer, tasks
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+
+import jax
+import numpy as np
+
+from train import checkpoint, policy, sharding
+from train.config import TrainConfig
+from train.dataset import DemoDataset, prefetch
+from train.loop import run_loop
+from train.metrics import JsonlWriter
+from train.normalization import NormStats
+from train.optimizer import adamw
+from train.train_state import TrainState
+from train.train_step import make_train_step
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedPolicy:
+    params: dict
+    cfg: policy.Config
+    stats: NormStats
+    meta: dict
+
+
+def load_policy(path: str) -> LoadedPolicy:
+    """Params, model config and normalization stats of a checkpoint folder (or of a stage's latest)."""
+    if os.path.isdir(os.path.join(path, "ckpt")):
+        path = os.path.join(path, "ckpt")
+    if not os.path.exists(os.path.join(path, "meta.json")):
+        found = checkpoint.latest(path)
+        if found is None:
+            raise checkpoint.CheckpointError(f"no checkpoint under {path}")
+        path = found
+    meta = checkpoint.read_meta(path)
+    cfg = policy.config_from_json(meta["extra"]["model_config"])
+    template = jax.eval_shape(lambda: policy.init_params(jax.random.PRNGKey(0), cfg))
+    params, meta = checkpoint.restore(path, template, prefix="params")
+    return LoadedPolicy(params=params, cfg=cfg, stats=NormStats.from_json(meta["extra"]["norm_stats"]), meta=meta)
+
+
+def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDataset, mesh, *,
+                init_from: LoadedPolicy | None = None, stats: NormStats | None = None,
+                until: int | None = None, progress: bool = True, desc: str = "train") -> tuple[TrainState, NormStats]:
+    """Train `cfg` on `dataset` for `tcfg.steps` (resuming from `out/ckpt` when present).
+
+    `init_from`: pretrained weights copied into every matching leaf (new tactile/gate leaves fresh) and
+    its normalization stats reused. `until` stops early after that step (the schedule stays tcfg.steps).
+    """
+    sharding.check_batch_size(tcfg.batch_size, mesh)
+    os.makedirs(out, exist_ok=True)
+    stats = stats or (init_from.stats if init_from is not None else dataset.stats)
+    key = jax.random.PRNGKey(tcfg.seed)
+    k_init, k_state = jax.random.split(key)
+    if init_from is not None:
+        params, report = policy.init_from_pretrained(k_init, cfg, init_from.params)
+    else:
+        params, report = policy.init_params(k_init, cfg), None
+    trainable = policy.trainable_mask(params, tcfg.freeze_slow)
+    optimizer = adamw(tcfg.adamw(), trainable)
+    state = TrainState.create(params, optimizer, k_state)
+    extra = {"model_config": policy.config_to_json(cfg), "train_config": dataclasses.asdict(tcfg),
+             "norm_stats": stats.to_json(), "tokenizer": dataset.manifest.get("tokenizer", {}),
+             "tasks": dataset.tasks, "stage_names": dataset.manifest.get("stage_names", {})}
+    ckpt_dir = os.path.join(out, "ckpt")
+    last = checkpoint.latest(ckpt_dir)
+    if last is not None:
+        meta = checkpoint.read_meta(last)
+        checkpoint.check_extra(meta, "model_config", extra["model_config"], last)
+        checkpoint.check_extra(meta, "train_config", extra["train_config"], last)
+        state, _ = checkpoint.restore(last, state)
+        stats = NormStats.from_json(meta["extra"]["norm_stats"])
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump({**extra, "dataset": dataset.root, "devices": mesh.size,
+                   "init": None if report is None else {k: len(v) for k, v in report.items()},
+                   "fresh_leaves": None if report is None else report["fresh"]}, f, indent=1)
+
+    start = int(state.step)
+    stop = min(tcfg.steps, until if until is not None else tcfg.steps)
+    state = sharding.put_replicated(state, mesh)
+    if start >= stop:
+        return state, stats
+    step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg), optimizer, mesh, trainable)
+    make_batch = lambda step: dataset.sample(np.random.default_rng([tcfg.seed, step]), tcfg.batch_size,
+                                             cfg.chunk, cfg.dual_stream, stats)
+    batches = prefetch(make_batch, range(start, stop), lambda b: sharding.put_batch(b, mesh))
+    save = lambda st: checkpoint.save(ckpt_dir, int(st.step), st, extra)
+    with JsonlWriter(os.path.join(out, "metrics.jsonl")) as writer:
+        state = run_loop(state, step_fn, batches, start=start, total_steps=stop, writer=writer,
+                         log_every=tcfg.log_every, ckpt_every=tcfg.ckpt_every, save=save,
+                         samples_per_step=tcfg.batch_size, desc=desc, progress=progress)
+    save(state)
+    return state, stats
