@@ -4,5 +4,11 @@
     state = jax.jit(env.reset)(key)
     state = jax.jit(env.step)(state, action)   # action [14]; vmap both for batches
 """
+import contextlib as _contextlib
+import sys as _sys
+
+with _contextlib.redirect_stdout(_sys.stderr):  # mujoco.mjx prints failed optional imports
+  import mujoco.mjx  # noqa: F401
+
 from envs_mjx.env import CONTROL_DT, Env, EnvConfig, State, make  # noqa: F401
 from envs_mjx import tasks  # noqa: F401  (callable: `envs_mjx.tasks()` lists the task names)

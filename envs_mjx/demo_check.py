@@ -1,0 +1,51 @@
+"""Scripted-controller check: per-sub-stage success rates over N episodes.
+
+    python -m envs_mjx.demo_check --task stamp --episodes 256 --seed 0 [--blind] [--json]
+
+All episodes run as vmapped batches of `--chunk` envs (default: all N in one batch).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def check(task: str, episodes: int, seed: int, blind: bool = False, chunk: int | None = None) -> dict:
+  """{"task", "blind", "episodes", "stages": {name: success rate}} of the scripted controller."""
+  import envs_mjx
+  from envs_mjx import rollout
+  env = envs_mjx.make(task, render=False)
+  success = rollout.run_chunked(env, seed, episodes, chunk or episodes, blind=blind)
+  rates = success.mean(0)
+  return {"task": task, "blind": blind, "episodes": episodes,
+          "stages": {n: float(r) for n, r in zip(env.stage_names, rates)}}
+
+
+def main(argv=None) -> int:
+  import envs_mjx
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--task", required=True, help=f"one of: {', '.join(envs_mjx.tasks())}")
+  p.add_argument("--episodes", type=int, default=64)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--blind", action="store_true", help="touch replaced by the controller's nominal values")
+  p.add_argument("--chunk", type=int, default=None, help="envs per batch (default: all episodes)")
+  p.add_argument("--json", action="store_true", help="print one JSON object")
+  a = p.parse_args(argv)
+  if a.task not in envs_mjx.tasks():
+    p.error(f"unknown task {a.task!r}; valid tasks: {', '.join(envs_mjx.tasks())}")
+  t0 = time.time()
+  res = check(a.task, a.episodes, a.seed, a.blind, a.chunk)
+  if a.json:
+    print(json.dumps(res))
+  else:
+    mode = "blind" if a.blind else "touch"
+    print(f"{a.task} ({mode}, {a.episodes} episodes, seed {a.seed}, {time.time() - t0:.0f} s)")
+    for name, r in res["stages"].items():
+      print(f"  {name:<16s} {100 * r:6.1f} %")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
