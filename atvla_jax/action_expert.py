@@ -25,7 +25,7 @@ def init_action_expert(key, cfg: Config) -> dict:
         "final_modulation": init_dense(kf, d, (2, d), scale=zero),
         "action_in": init_dense(ki, cfg.action_dim, d),
         "position": init_embedding(kp, 1 + cfg.chunk, d),
-        "blocks": jax.vmap(lambda k: init_dit_block(k, cfg))(jax.random.split(kb, cfg.expert_layers)),
+        "blocks": [init_dit_block(k, cfg) for k in jax.random.split(kb, cfg.expert_layers)],
         "action_out": init_dense(ko, d, cfg.action_dim, scale=0.1),
     }
 
@@ -37,35 +37,29 @@ def time_conditioning(params: dict, t: jax.Array, cfg: Config) -> tuple[jax.Arra
     return dense(params["time_modulation"], emb), dense(params["final_modulation"], emb)
 
 
+def layer_caches(cache: SlowCache) -> list[tuple[jax.Array, jax.Array]]:
+    """Split the cache into per-layer (keys, values) `[B, T, Hkv, Dh]` (done once, outside the Euler loop)."""
+    return [(cache.keys[i], cache.values[i]) for i in range(cache.keys.shape[0])]
+
+
 def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.Array, final_mod: jax.Array,
-                  cache: SlowCache, cfg: Config, *, return_weights: bool = False):
+                  layers_kv: list, mask: jax.Array, cfg: Config, *, return_weights: bool = False):
     """Predict the flow velocity.
 
     cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
-    `[B or 1, 2, D]`, cache keys/values `[L, B, T, Hkv, Dh]`. Returns v `[B, H, A]` f32 (and cross-attention
-    weights `[L, B, Hq, 1+H, T]` if `return_weights`).
+    `[B or 1, 2, D]`, layers_kv per layer (keys, values) `[B, T, Hkv, Dh]` (`layer_caches`), mask `[B, T]`.
+    Returns v `[B, H, A]` f32 (and cross-attention weights `[L, B, Hq, 1+H, T]` if `return_weights`).
     """
     dtype = jnp.dtype(cfg.dtype)
     x = jnp.concatenate([cond.astype(dtype)[:, None, :], dense(params["action_in"], x_t.astype(dtype))], axis=1)
     x = x + params["position"].astype(dtype)  # [B, 1+H, D]
     block_mod = block_mod.astype(dtype)
-
-    def layer(h, xs):
-        block, keys, values = xs
+    weights = []
+    for block, (keys, values) in zip(params["blocks"], layers_kv):
         with jax.named_scope("dit_block"):
-            out = dit_block(block, h, block_mod, keys, values, cache.mask, return_weights=return_weights)
-        return out if return_weights else (out, None)
-
-    if cfg.scan_layers:
-        x, weights = jax.lax.scan(layer, x, (params["blocks"], cache.keys, cache.values))
-    else:
-        weights = []
-        for i in range(cfg.expert_layers):
-            xs = jax.tree.map(lambda a: a[i], (params["blocks"], cache.keys, cache.values))
-            x, w = layer(x, xs)
-            weights.append(w)
-        weights = jnp.stack(weights) if return_weights else None
+            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, return_weights=True)
+        weights.append(w)
     shift, scale = final_mod[:, 0].astype(dtype), final_mod[:, 1].astype(dtype)
     x = layer_norm({}, x[:, 1:]) * (1 + scale[:, None]) + shift[:, None]
     v = dense(params["action_out"], x).astype(jnp.float32)
-    return (v, weights) if return_weights else v
+    return (v, jnp.stack(weights)) if return_weights else v

@@ -1,7 +1,7 @@
 """Grouped-query attention: the one attention kernel used by the slow stream and the action expert.
 
 Letters in einsum strings: b batch, s query tokens, t key tokens, k KV heads, g query heads per KV head,
-d head dim, m model width.
+h query heads, d head dim, m model width, j fused q/k/v heads.
 """
 from __future__ import annotations
 
@@ -14,16 +14,14 @@ NEG_INF = -1e30
 
 
 def init_attention(key, d_model: int, heads: int, kv_heads: int, head_dim: int, *, with_kv: bool = True) -> dict:
-    """Q (and K, V unless `with_kv=False`, as in cross-attention to a precomputed cache) and O projections."""
-    kq, kk, kv, ko = jax.random.split(key, 4)
-    params = {
-        "q": init_dense(kq, d_model, (heads, head_dim), bias=False),
+    """Self-attention projections (`qkv`: one fused `[M, Hq + 2 Hkv, Dh]` weight, so one matmul) or, with
+    `with_kv=False`, cross-attention to a precomputed cache (`q` only); plus the output projection `o`."""
+    kq, ko = jax.random.split(key)
+    n = heads + 2 * kv_heads if with_kv else heads
+    return {
+        ("qkv" if with_kv else "q"): init_dense(kq, d_model, (n, head_dim), bias=False),
         "o": {"w": jax.random.normal(ko, (heads, head_dim, d_model), jnp.float32) / (heads * head_dim) ** 0.5},
     }
-    if with_kv:
-        params["k"] = init_dense(kk, d_model, (kv_heads, head_dim), bias=False)
-        params["v"] = init_dense(kv, d_model, (kv_heads, head_dim), bias=False)
-    return params
 
 
 def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None):
@@ -44,15 +42,15 @@ def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = No
 
 
 def project_q(params: dict, x: jax.Array) -> jax.Array:
-    """`[B, S, M] -> [B, S, Hq, Dh]`."""
+    """Cross-attention query `[B, S, M] -> [B, S, Hq, Dh]`."""
     return jnp.einsum("bsm,mhd->bshd", x, params["q"]["w"].astype(x.dtype))
 
 
-def project_kv(params: dict, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`[B, T, M] -> ([B, T, Hkv, Dh], [B, T, Hkv, Dh])`."""
-    k = jnp.einsum("btm,mkd->btkd", x, params["k"]["w"].astype(x.dtype))
-    v = jnp.einsum("btm,mkd->btkd", x, params["v"]["w"].astype(x.dtype))
-    return k, v
+def project_qkv(params: dict, x: jax.Array, kv_heads: int):
+    """`[B, S, M]` -> q `[B, S, Hq, Dh]`, k and v `[B, S, Hkv, Dh]` from the fused weight."""
+    qkv = jnp.einsum("bsm,mjd->bsjd", x, params["qkv"]["w"].astype(x.dtype))
+    hq = qkv.shape[2] - 2 * kv_heads
+    return qkv[:, :, :hq], qkv[:, :, hq: hq + kv_heads], qkv[:, :, hq + kv_heads:]
 
 
 def project_out(params: dict, o: jax.Array) -> jax.Array:
@@ -60,9 +58,8 @@ def project_out(params: dict, o: jax.Array) -> jax.Array:
     return jnp.einsum("bshd,hdm->bsm", o, params["o"]["w"].astype(o.dtype))
 
 
-def self_attention(params: dict, x: jax.Array, mask: jax.Array | None = None, *, return_weights: bool = False):
-    """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys)."""
-    k, v = project_kv(params, x)
-    out, weights = attend(project_q(params, x), k, v, mask)
-    y = project_out(params, out)
-    return (y, weights) if return_weights else y
+def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None):
+    """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys) -> `[B, S, M]`."""
+    q, k, v = project_qkv(params, x, kv_heads)
+    out, _ = attend(q, k, v, mask)
+    return project_out(params, out)

@@ -87,7 +87,6 @@ class Config:
     # numerics / compute layout
     dtype: str = "float32"  # compute dtype ("float32" | "bfloat16"); softmax, norms and the gate stay f32
     adaln_zero: bool = True  # zero-init the adaLN gates (DiT adaLN-Zero); tests turn it off for random nets
-    scan_layers: bool = False  # lax.scan over expert layers (compile time) instead of unrolling (latency)
     unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
 
     def __post_init__(self):
@@ -170,7 +169,7 @@ CONFIGS = {
         vocab_size=92544, max_text_tokens=32, slow_layers=24, slow_width=2048, slow_heads=16,
         slow_kv_heads=8, slow_head_dim=128, chunk=30, expert_layers=24, expert_width=1024,
         expert_heads=16, expert_kv_heads=8, expert_head_dim=64, time_embed_dim=256,
-        tactile_hidden=512, gate_hidden=256, scan_layers=True,
+        tactile_hidden=512, gate_hidden=256,
     ),
 }
 

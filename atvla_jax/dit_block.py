@@ -37,7 +37,7 @@ def _modulate(x, shift, scale):
 
 
 def dit_block(params: dict, x: jax.Array, time_mod: jax.Array, keys: jax.Array, values: jax.Array,
-              mask: jax.Array, *, return_weights: bool = False):
+              mask: jax.Array, cfg: Config, *, return_weights: bool = False):
     """One block.
 
     x `[B, S, D]` (S = 1 + H), time_mod `[B or 1, 9, D]` (shared time modulation), keys/values of this
@@ -46,7 +46,7 @@ def dit_block(params: dict, x: jax.Array, time_mod: jax.Array, keys: jax.Array, 
     mod = (time_mod + params["modulation"]).astype(x.dtype)
     shift1, scale1, gate1, shift2, scale2, gate2, shift3, scale3, gate3 = (mod[:, i] for i in range(N_MODULATIONS))
     with jax.named_scope("self_attention"):
-        x = x + gate1[:, None] * self_attention(params["self_attn"], _modulate(x, shift1, scale1))
+        x = x + gate1[:, None] * self_attention(params["self_attn"], _modulate(x, shift1, scale1), cfg.expert_kv_heads)
     with jax.named_scope("adaptive_cross_attention"):
         y, weights = cross_attention(params["cross_attn"], _modulate(x, shift2, scale2), keys, values, mask)
         x = x + gate2[:, None] * y

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.action_expert import action_expert, time_conditioning
+from atvla_jax.action_expert import action_expert, layer_caches, time_conditioning
 from atvla_jax.adaptive_cross_attention import select_query_token
 from atvla_jax.config import Config
 from atvla_jax.flow_matching import euler_sample, time_grid
@@ -53,9 +53,11 @@ def query_switch(state_token, tactile_token, logit, cfg: Config, active=None):
 def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.Array, cfg: Config) -> jax.Array:
     """Euler-integrate the expert's flow from `noise [B, H, A]` given the condition token `cond [B, D]`."""
     block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)  # [N, 9, D], [N, 2, D]
+    layers_kv = layer_caches(cache)
 
     def velocity(x, i):
-        return action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], cache, cfg)
+        return action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], layers_kv,
+                             cache.mask, cfg)
 
     return euler_sample(velocity, noise, cfg)
 

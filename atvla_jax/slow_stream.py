@@ -35,7 +35,7 @@ def slow_tokens(params: dict, obs_slow: dict, cfg: Config) -> tuple[jax.Array, j
     x = jnp.concatenate([image_tokens, text], axis=1)
     mask = jnp.concatenate([jnp.ones(image_tokens.shape[:2], bool), text_mask], axis=1)
     with jax.named_scope("backbone"):
-        x = transformer_stack(params["backbone"], x, mask)
+        x = transformer_stack(params["backbone"], x, mask, cfg.slow_kv_heads)
     return layer_norm(params["norm"], x), mask
 
 

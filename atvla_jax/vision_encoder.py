@@ -49,7 +49,7 @@ def vision_encoder(params: dict, images: jax.Array, cfg: Config) -> jax.Array:
     x = dense(params["patch_embed"], x) + params["position"].astype(dtype)  # [B, C, N, D]
     if cfg.vit_layers:
         n, d = x.shape[2:]
-        x = transformer_stack(params["vit"], x.reshape(b * c, n, d), None)
+        x = transformer_stack(params["vit"], x.reshape(b * c, n, d), None, cfg.vit_heads)
         x = mlp(params["projector"], layer_norm(params["vit_norm"], x)).reshape(b, c, n, cfg.slow_width)
     x = x + params["camera"].astype(dtype)[None, :, None, :]
     return x.reshape(b, c * cfg.tokens_per_camera, cfg.slow_width)

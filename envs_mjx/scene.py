@@ -156,7 +156,8 @@ class SceneBuilder:
     {"".join(self.assets)}
   </asset>
   <default>
-    <geom contype="0" conaffinity="0" material="flat" solref="0.004 1" solimp="0.95 0.99 0.001"/>
+    <geom contype="0" conaffinity="0" material="flat" solref="0.008 1" solimp="0.95 0.99 0.001"/>
+    <pair solref="0.008 1" solimp="0.99 0.999 0.001"/>
   </default>
   <worldbody>
     <light pos="0 -0.3 1.2" dir="0 0.25 -1" directional="true"/>

@@ -62,8 +62,9 @@ def test_one_vs_four_fake_devices_same_loss_and_params(tmp_path):
     assert r["loss_1"][0] != r["loss_1"][1]  # two different steps, not one value repeated
     keys = [k[3:] for k in r.files if k.startswith("p1/")]
     assert len(keys) > 10
-    moved = 0
+    # Adam divides by sqrt(v): near-zero gradient entries turn f32 reduction-order noise into visible
+    # update differences, so params agree to 1% of one step's lr (1e-2), not to machine epsilon
     for k in keys:
-        np.testing.assert_allclose(r["p1/" + k], r["p4/" + k], rtol=1e-4, atol=1e-5, err_msg=k)
+        np.testing.assert_allclose(r["p1/" + k], r["p4/" + k], rtol=1e-4, atol=1e-4, err_msg=k)
     # the steps really trained: params moved away from init (lr 1e-2), compare across devices is meaningful
     assert max(float(np.abs(r["p1/" + k]).max()) for k in keys) > 0

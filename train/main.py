@@ -36,6 +36,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--config", default=DEFAULTS["config"], help="model config: sim_small | sim | go1 (default: %(default)s)")
     g.add_argument("--devices", type=int, default=0, help="devices in the data-parallel mesh (0 = all local devices)")
     g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="override model config fields, e.g. --set expert_layers=2 chunk=8")
+    g.add_argument("--compile-cache", default=os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache"),
+                   help="persistent XLA compilation cache folder ('' = off; default: %(default)s)")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("demos")
     g.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="tasks of the demos and of pretraining")
@@ -94,9 +98,17 @@ def stage_demos(args) -> str:
     return generate(out, tasks=args.tasks, episodes=args.demo_episodes, seed=args.seed, image_size=_image_size(args))
 
 
-def _image_size(args) -> int:
+def model_config(args, variant: str, tactile_format=None):
+    """The named model config with the --set overrides."""
     from train import policy
-    return policy.make_config(args.config, "Ex0").image_size
+    try:
+        return policy.with_overrides(policy.make_config(args.config, variant, tactile_format), args.set)
+    except ValueError as e:
+        raise SystemExit(f"--set: {e}") from e
+
+
+def _image_size(args) -> int:
+    return model_config(args, "Ex0").image_size
 
 
 def _mesh(args):
@@ -116,7 +128,7 @@ def stage_pretrain(args, mesh) -> str:
     from train import policy
     from train.dataset import DemoDataset
     from train.trainer import train_stage
-    cfg = policy.make_config(args.config, "Ex0")
+    cfg = model_config(args, "Ex0")
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
@@ -133,7 +145,7 @@ def stage_finetune(args, mesh) -> list[str]:
     init = load_policy(args.init or os.path.join(args.run, "pretrain"))
     outs = []
     for variant in args.variant:
-        cfg = policy.make_config(args.config, variant, args.format)
+        cfg = model_config(args, variant, args.format)
         dataset = DemoDataset(demos_dir(args), tasks=args.finetune_tasks or args.tasks,
                               tactile_format=cfg.tactile_format if cfg.uses_touch else None)
         out = os.path.join(args.run, f"finetune_{cfg.variant}")
@@ -160,8 +172,17 @@ def stage_eval(args, models: list[str] | None = None) -> list[dict]:
                            progress=not args.no_progress)
 
 
+def setup_jax(args) -> None:
+    """Process-wide JAX settings of the CLI (never at import): the persistent compilation cache."""
+    if args.compile_cache:
+        import jax
+        jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.compile_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    setup_jax(args)
     os.makedirs(args.run, exist_ok=True)
     timer = Timer(args.run)
     t_all = time.perf_counter()

@@ -43,6 +43,19 @@ def make_config(name: str, variant: str = "Ex3", tactile_format: str | None = No
     return model_config_lib.get(name, variant=resolve_variant(variant, tactile_format), **overrides)
 
 
+def with_overrides(cfg: Config, items) -> Config:
+    """`cfg` with "field=value" overrides, each value parsed as the field's type."""
+    types = {f.name: type(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    over = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in types:
+            raise ValueError(f"{item}: no model config field {name!r}")
+        kind = types[name]
+        over[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return dataclasses.replace(cfg, **over)
+
+
 def config_to_json(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
@@ -51,8 +64,12 @@ def config_from_json(d: dict) -> Config:
     return Config(**d)
 
 
+_init_jit = jax.jit(model.init, static_argnums=1)  # one compiled init (eager init dispatches ~1000 tiny ops)
+
+
 def init_params(key, cfg: Config) -> dict:
-    return model.init(key, cfg)
+    """Random f32 params of `cfg` (a nested dict)."""
+    return _init_jit(key, cfg)
 
 
 def loss(params, batch, key, cfg: Config):

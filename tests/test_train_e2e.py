@@ -1,0 +1,46 @@
+"""End to end at tiny scale: `python -m train.main` pretrain -> fine-tune -> closed-loop eval in MJX
+completes and writes its sub-stage table (demos: a synthetic set in the shard format, so the test
+does not pay for compiling the scripted controllers; the real demos are the default run's job)."""
+import json
+import os
+import sys
+
+from train import main as cli
+from train.metrics import read_jsonl
+from train.synthetic import write_synthetic_shards
+
+sys.path.insert(0, os.path.dirname(__file__))
+from train_tiny import TINY  # noqa: E402
+
+
+def test_tiny_run_writes_its_table(tmp_path, capsys):
+    demos = write_synthetic_shards(str(tmp_path / "demos"), tasks=("pick_place", "stamp"), episodes=2,
+                                   horizon=10, image_size=16)
+    run = str(tmp_path / "run")
+    overrides = [f"{k}={v}" for k, v in TINY.items()]
+    rc = cli.main(["--run", run, "--demos", demos, "--tasks", "pick_place", "stamp", "--pretrain-steps", "2",
+                   "--finetune-steps", "2", "--batch", "4", "--eval-tasks", "pick_place", "--episodes", "3",
+                   "--eval-batch", "4", "--horizon", "3", "--models", "finetune_Ex3", "--no-progress",
+                   "--compile-cache", "", "--set", *overrides])
+    assert rc == 0
+    for stage in ("pretrain", "finetune_Ex3"):
+        rows = read_jsonl(os.path.join(run, stage, "metrics.jsonl"))
+        assert [r["step"] for r in rows] == [0, 1] and all(r["loss"] > 0 for r in rows)
+        assert os.path.exists(os.path.join(run, stage, "ckpt", "step_0000002", "arrays.npz"))
+    result = json.load(open(os.path.join(run, "eval", "eval.json")))
+    (ev,) = result["evals"]
+    assert ev["variant"] == "Ex3" and ev["train_steps"] == 2
+    modes = ev["tasks"]["pick_place"]
+    assert set(modes) == {"with", "zeros", "dropout"}
+    for summary in modes.values():
+        names = [s["name"] for s in summary["stages"]]
+        assert names == ["grasp", "place"]
+        for s in summary["stages"]:
+            lo, hi = s["ci95"]
+            assert s["episodes"] == 3 and 0 <= lo <= s["rate"] <= hi <= 1
+        assert 0 <= summary["gate_on"] <= 1 and summary["slow_calls"] > 0
+    md = open(os.path.join(run, "eval", "eval.md")).read()
+    assert "| finetune_Ex3 (Ex3) | zeros |" in md and "grasp ->" in md
+    assert "### pick_place" in capsys.readouterr().out
+    timings = json.load(open(os.path.join(run, "timings.json")))
+    assert {"pretrain", "finetune", "eval", "all"} <= set(timings)

@@ -1,0 +1,85 @@
+"""Checkpoints in the training stage: save -> restore -> continue equals an uninterrupted run;
+a mismatched config or corrupt checkpoint is refused with a clear error; fine-tuning copies the
+pretrained weights into the new variant and keeps a frozen slow stream fixed."""
+import os
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from train import checkpoint, policy, sharding
+from train.config import TrainConfig
+from train.dataset import DemoDataset
+from train.synthetic import write_synthetic_shards
+from train.trainer import load_policy, train_stage
+
+sys.path.insert(0, os.path.dirname(__file__))
+from train_tiny import TINY  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return write_synthetic_shards(str(tmp_path_factory.mktemp("demos")), episodes=3, horizon=12, image_size=16)
+
+
+def _params(run):
+    return checkpoint.flatten(load_policy(run).params)
+
+
+def test_resume_equals_uninterrupted_and_refuses_mismatch(demos, tmp_path):
+    cfg = policy.make_config("sim_small", "Ex3", **TINY)
+    ds = DemoDataset(demos, tactile_format="force6d")
+    mesh = sharding.make_mesh(1)
+    tcfg = TrainConfig(steps=4, batch_size=4, lr=1e-2, warmup_steps=1, log_every=1)
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    train_stage(a, cfg, tcfg, ds, mesh, progress=False)
+    train_stage(b, cfg, tcfg, ds, mesh, until=2, progress=False)
+    assert checkpoint.read_meta(checkpoint.latest(os.path.join(b, "ckpt")))["step"] == 2
+    train_stage(b, cfg, tcfg, ds, mesh, progress=False)  # resumes at step 2
+    pa, pb = _params(a), _params(b)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        np.testing.assert_allclose(pa[k], pb[k], rtol=1e-6, atol=1e-7, err_msg=k)
+    first = _params_at(b, 2)
+    assert any(not np.allclose(first[k], pb[k]) for k in pb)  # steps 3-4 really ran after the resume
+
+    # the same folder with another model config is refused, naming the field
+    other = policy.make_config("sim_small", "Ex3", **{**TINY, "expert_width": 48})
+    with pytest.raises(checkpoint.CheckpointError, match="expert_width"):
+        train_stage(b, other, tcfg, ds, mesh, progress=False)
+    # a corrupt latest checkpoint is refused too
+    last = checkpoint.latest(os.path.join(b, "ckpt"))
+    with open(os.path.join(last, "arrays.npz"), "r+b") as f:
+        f.seek(100)
+        f.write(b"\x00" * 64)
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        train_stage(b, cfg, tcfg, ds, mesh, progress=False)
+
+
+def _params_at(run, step):
+    arrays, _ = checkpoint.load_flat(os.path.join(run, "ckpt", f"step_{step:07d}"))
+    return {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")}
+
+
+def test_finetune_from_pretrained_keeps_weights_and_freezes_slow(demos, tmp_path):
+    mesh = sharding.make_mesh(1)
+    pre_cfg = policy.make_config("sim_small", "Ex0", **TINY)
+    tcfg = TrainConfig(steps=2, batch_size=4, lr=1e-2, warmup_steps=1)
+    pre = str(tmp_path / "pre")
+    train_stage(pre, pre_cfg, tcfg, DemoDataset(demos, tactile_format=None), mesh, progress=False)
+    init = load_policy(pre)
+    ft_cfg = policy.make_config("sim_small", "Ex3", **TINY)
+    ft = str(tmp_path / "ft")
+    # zero steps: the initial fine-tune params are the pretrained ones where shared, fresh elsewhere
+    train_stage(ft, ft_cfg, TrainConfig(steps=2, batch_size=4, freeze_slow=True, lr=1e-2, warmup_steps=1),
+                DemoDataset(demos, tactile_format="force6d"), mesh, init_from=init, progress=False)
+    p_pre, p_ft = checkpoint.flatten(init.params), _params(ft)
+    assert any(k.startswith("tactile_gate/") for k in p_ft) and not any(k.startswith("tactile_gate/") for k in p_pre)
+    for k, v in p_pre.items():
+        if k.startswith("slow/"):  # frozen: bit-identical after fine-tuning
+            np.testing.assert_array_equal(p_ft[k], v, err_msg=k)
+    moved = [k for k in p_pre if k.startswith("expert/") and not np.allclose(p_pre[k], p_ft[k])]
+    assert moved  # the action expert was trained from the pretrained values
+    # the fine-tune reuses the pretrained normalization stats
+    np.testing.assert_array_equal(load_policy(ft).stats.action_mean, init.stats.action_mean)
