@@ -55,20 +55,22 @@ class Config:
     vit_layers: int = 0
     vit_width: int = 128
     vit_heads: int = 4
+    vit_mlp_ratio: float = 4.0
     # slow-stream backbone (bidirectional over [image tokens, text tokens])
     slow_layers: int = 2
     slow_width: int = 128
     slow_heads: int = 4
     slow_kv_heads: int = 4
     slow_head_dim: int = 32
-    mlp_ratio: float = 4.0
+    mlp_ratio: float = 4.0  # backbone (GELU MLP; 6.0 matches the params and FLOPs of a 4x SwiGLU)
     # action expert (DiT over [condition token, H noisy action tokens])
     chunk: int = 16  # H
     expert_layers: int = 4
     expert_width: int = 128
-    expert_heads: int = 4
-    expert_kv_heads: int = 2
-    expert_head_dim: int = 32
+    expert_heads: int = 2  # few wide heads and one KV head: at batch 1 on CPU each head is a separate tiny matmul
+    expert_kv_heads: int = 1
+    expert_head_dim: int = 64
+    expert_mlp_ratio: float = 2.0
     time_embed_dim: int = 64
     # tactile encoder / gate
     tactile_hidden: int = 128
@@ -159,16 +161,16 @@ CONFIGS = {
     "sim": Config(
         name="sim", patch_size=4, slow_layers=6, slow_width=384, slow_heads=6, slow_kv_heads=6,
         slow_head_dim=64, expert_layers=6, expert_width=384, expert_heads=6, expert_kv_heads=2,
-        expert_head_dim=64, time_embed_dim=128, tactile_hidden=256, gate_hidden=128,
+        expert_head_dim=64, expert_mlp_ratio=4.0, time_embed_dim=128, tactile_hidden=256, gate_hidden=128,
     ),
     # GO-1-sized random weights for latency only: InternViT-300M-like tower (448 px, 256 tokens per camera:
     # patch 28 stands in for patch 14 + 2x2 pixel shuffle), InternLM2-1.8B-like 24 x 2048 backbone,
     # action expert 24 x 1024, 16 heads / 8 KV heads, head dim 64, chunk 30, 5 flow steps.
     "go1": Config(
         name="go1", image_size=448, patch_size=28, vit_layers=24, vit_width=1024, vit_heads=16,
-        vocab_size=92544, max_text_tokens=32, slow_layers=24, slow_width=2048, slow_heads=16,
+        vocab_size=92544, max_text_tokens=32, slow_layers=24, slow_width=2048, slow_heads=16, mlp_ratio=6.0,
         slow_kv_heads=8, slow_head_dim=128, chunk=30, expert_layers=24, expert_width=1024,
-        expert_heads=16, expert_kv_heads=8, expert_head_dim=64, time_embed_dim=256,
+        expert_heads=16, expert_kv_heads=8, expert_head_dim=64, expert_mlp_ratio=4.0, time_embed_dim=256,
         tactile_hidden=512, gate_hidden=256,
     ),
 }

@@ -27,7 +27,7 @@ def init_dit_block(key, cfg: Config) -> dict:
     return {
         "self_attn": init_attention(ks, d, cfg.expert_heads, cfg.expert_kv_heads, cfg.expert_head_dim),
         "cross_attn": init_cross_attention(kc, cfg),
-        "mlp": init_mlp(km, d, int(d * cfg.mlp_ratio), d),
+        "mlp": init_mlp(km, d, int(d * cfg.expert_mlp_ratio), d),
         "modulation": modulation,  # [9, D] per-layer offset added to the shared time modulation
     }
 

@@ -27,7 +27,7 @@ def init_vision_encoder(key, cfg: Config) -> dict:
     }
     if cfg.vit_layers:
         params["vit"] = init_transformer_stack(kvit, cfg.vit_layers, d, cfg.vit_heads, cfg.vit_heads,
-                                               d // cfg.vit_heads, cfg.mlp_ratio)
+                                               d // cfg.vit_heads, cfg.vit_mlp_ratio)
         params["vit_norm"] = init_layer_norm(d)
         params["projector"] = init_mlp(kproj, d, cfg.slow_width, cfg.slow_width)
     return params

@@ -177,22 +177,25 @@ class Env:
     target = jnp.where(finite, self.clip_action(jnp.where(jnp.isfinite(action), action, 0.0)),
                        state.info["target"])
     m = self.spec.apply(self.h, self.mx, state.params)
-    d = state.data.replace(ctrl=self._ctrl(target))
+    # The servo set-point ramps linearly from the last target to the new one over the substeps
+    # (as a robot's interpolating controller does), so motion is smooth within a control step.
+    prev = state.info["target"]
+    n = self.cfg.substeps
 
-    def substep(d, _):
+    def substep(d, i):
+      frac = (i + 1).astype(jnp.float32) / n
+      d = d.replace(ctrl=self._ctrl(prev + frac * (target - prev)))
       return mjx.step(m, d), None
 
-    d, _ = jax.lax.scan(substep, d, None, length=self.cfg.substeps)
+    d, _ = jax.lax.scan(substep, state.data, jnp.arange(n))
     rng, k_obs = jax.random.split(state.info["rng"])
     obs = self.observe(k_obs, m, d, state.params)
     now, task_state = self.spec.stages(self.h, m, d, state.params, state.task_state)
-    prev = jnp.concatenate([jnp.ones(1, bool), state.success[:-1]])
     # Ordered: stage k counts once k - 1 has been reached (now or before).
     success = state.success
     for k in range(self.n_stages):
       ok_prev = jnp.ones((), bool) if k == 0 else success[k - 1]
       success = success.at[k].set(success[k] | (now[k] & ok_prev))
-    del prev
     stage = jnp.sum(success).astype(jnp.int32)
     step = state.info["step"] + 1
     return state._replace(

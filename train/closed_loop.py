@@ -1,6 +1,9 @@
 """Closed-loop evaluation of trained checkpoints on MJX tasks: builds envs, compiles, runs, writes tables."""
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import os
 import time
 
@@ -26,11 +29,22 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     timings = {}
     for ti, task in enumerate(tasks):
         env = envs_mjx.make(task, image_size=policies[0][1].cfg.image_size)
-        for e, (_, lp), modes in zip(evals, policies, modes_of):
+        for e, (path, lp), modes in zip(evals, policies, modes_of):
+            # finished (model, task) parts are kept, so a run cut off by a time limit resumes
+            tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, ti,
+                              dataclasses.asdict(ecfg), modes], sort_keys=True)
+            part = os.path.join(out, "parts", hashlib.sha256(tag.encode()).hexdigest()[:16] + ".json")
+            if os.path.exists(part):
+                e["tasks"][task] = json.load(open(part))
+                bar.update(len(modes) * ecfg.episodes)
+                continue
             t0 = time.perf_counter()
             rollout = make_rollout(env, lp.cfg, ecfg, lp.stats)
             e["tasks"][task] = evaluate_task(rollout, lp.params, env, ti, ecfg, modes, progress=bar)
             timings[f"{task}/{e['label']}"] = round(time.perf_counter() - t0, 1)
+            os.makedirs(os.path.dirname(part), exist_ok=True)
+            with open(part, "w") as f:
+                json.dump(e["tasks"][task], f)
     bar.close()
     meta = {"episodes per row": ecfg.episodes, "horizon": ecfg.horizon or "task default",
             "exec_steps": ecfg.exec_steps, "slow_ratio (gate active, dual-stream variants)": ecfg.slow_ratio,

@@ -47,6 +47,7 @@ SLOTS = np.array([[-0.02, 0.05], [-0.02, 0.22]], np.float32)  # target / distrac
 PULL_SPEED = 0.03  # m/s once ramped up
 STEER_GAIN = 0.015  # rad of heading per N of lateral load per control step
 YIELD_GAIN = 0.0006  # m of lateral give per N per control step
+PULL_END = L + 0.035  # commanded pull length: the gripper path lags the arc by up to ~2 cm
 
 
 def build(s):
@@ -172,7 +173,7 @@ def controller(h):
     nv = jnp.stack([-jnp.sin(c["psi"]), jnp.cos(c["psi"])])
     lat = jnp.dot(bm.pads_world_force(d, h.pad_geoms, force6d)[:2], nv)
     speed = PULL_SPEED * jnp.minimum(1.0, 0.3 + c["t"] * 0.04)
-    step = jnp.where(c["s"] < L + 0.01, speed * 0.04, 0.0)
+    step = jnp.where(c["s"] < PULL_END, speed * 0.04, 0.0)
     xy = jnp.where(pulling, c["xy"] + step * tv + YIELD_GAIN * lat * nv, tab[:2])
     psi = jnp.where(pulling, c["psi"] + STEER_GAIN * lat, 0.0)
     s_new = jnp.where(pulling, c["s"] + step, 0.0)
@@ -189,7 +190,7 @@ def controller(h):
         scripted.near(s, goals[0], "left", 0.01) & scripted.near(s, goals[0], "right", 0.01),
         scripted.near(s, goals[1], "left", 0.005) & scripted.near(s, goals[1], "right", 0.004),
         bm.both_loaded(force6d, "left") & bm.both_loaded(force6d, "right") & (c["t"] >= 3),
-        s_new >= L + 0.01,
+        s_new >= PULL_END,
         jnp.zeros((), bool)])
     c = scripted.advance({**c, "xy": xy, "psi": psi, "s": s_new}, goals, done, TIMEOUTS)
     return c["cmd"], c
