@@ -13,7 +13,12 @@ from atvla_jax.config import Config
 
 def sample_time(key, batch: int, cfg: Config) -> jax.Array:
     """`[B]` flow times from Beta(a, b) squeezed into [0.001, 1] (t = 0 is the clean action)."""
-    return jax.random.beta(key, cfg.time_beta_a, cfg.time_beta_b, (batch,)) * 0.999 + 0.001
+    if cfg.time_beta_b == 1.0:  # Beta(a, 1) has CDF t^a: sample by inversion (the general sampler's
+        # rejection loops cost seconds of CPU compile time in every train step)
+        t = jax.random.uniform(key, (batch,)) ** (1.0 / cfg.time_beta_a)
+    else:
+        t = jax.random.beta(key, cfg.time_beta_a, cfg.time_beta_b, (batch,))
+    return t * 0.999 + 0.001
 
 
 def interpolate(actions: jax.Array, noise: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array]:

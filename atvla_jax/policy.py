@@ -17,7 +17,7 @@ from atvla_jax.action_expert import action_expert, init_action_expert, layer_cac
 from atvla_jax.config import Config
 from atvla_jax.fast_stream import fast_stream as _fast_stream
 from atvla_jax.fast_stream import fast_tokens, query_switch
-from atvla_jax.flow_matching import flow_matching_loss, interpolate, sample_time, time_grid
+from atvla_jax.flow_matching import flow_matching_loss, interpolate, sample_time, time_grid  # noqa: F401 (sample_time is public)
 from atvla_jax.slow_cache import SlowCache, init_cache_projection
 from atvla_jax.slow_stream import init_slow_stream
 from atvla_jax.slow_stream import slow_stream as _slow_stream

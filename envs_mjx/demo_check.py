@@ -17,7 +17,8 @@ def check(task: str, episodes: int, seed: int, blind: bool = False, chunk: int |
   import envs_mjx
   from envs_mjx import rollout
   env = envs_mjx.make(task, render=False)
-  success = rollout.run_chunked(env, seed, episodes, chunk or episodes, blind=blind)
+  import envs_mjx.tasks as tasks_lib
+  success = rollout.run_chunked(env, seed, episodes, chunk or episodes, blind=blind, salt=tasks_lib.task_id(task))
   rates = success.mean(0)
   return {"task": task, "blind": blind, "episodes": episodes,
           "stages": {n: float(r) for n, r in zip(env.stage_names, rates)}}

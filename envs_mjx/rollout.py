@@ -24,12 +24,20 @@ def scripted_policy(env: Env, blind: bool = False):
   return ctl.init, act
 
 
+def to_uint8(x):
+  """[0, 1] floats -> uint8 (images are stored as bytes)."""
+  return jnp.round(jnp.clip(x, 0.0, 1.0) * 255).astype(jnp.uint8)
+
+
 def record_frame(state, action) -> dict:
-  """The per-frame record written to shards (observation before `action`, the action)."""
+  """The per-frame record written to shards (observation before `action`, the action).
+
+  Images and vt_image are converted to uint8 inside the jitted rollout to keep memory small.
+  """
   obs = state.obs
-  return {"images": obs["images"], "state": obs["state"], "action": action,
+  return {"images": to_uint8(obs["images"]), "state": obs["state"], "action": action,
           "force6d": obs["tactile"]["force6d"], "marker2d": obs["tactile"]["marker2d"],
-          "vt_image": obs["tactile"]["vt_image"], "contact": obs["contact"],
+          "vt_image": to_uint8(obs["tactile"]["vt_image"]), "contact": obs["contact"],
           "stage": state.stage, "success": state.success}
 
 
@@ -57,21 +65,21 @@ def batched_episode(env: Env, blind: bool, recorded: bool):
   return jax.jit(jax.vmap(lambda k: episode(env, k, blind, rec)))
 
 
-def episode_keys(seed: int, n: int):
-  """Per-episode keys: episode i's key depends only on (seed, i), never on the chunking."""
-  base = jax.random.PRNGKey(seed)
+def episode_keys(seed: int, n: int, salt: int = 0):
+  """Per-episode keys: episode i's key depends only on (seed, salt, i), never on the chunking."""
+  base = jax.random.fold_in(jax.random.PRNGKey(seed), salt)
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
 
 
 def run_chunked(env: Env, seed: int, episodes: int, chunk: int, blind: bool = False,
-                recorded: bool = False, on_chunk: Callable | None = None):
+                recorded: bool = False, on_chunk: Callable | None = None, salt: int = 0):
   """Roll out `episodes` in chunks of `chunk` envs; calls on_chunk(start, states, frames).
 
   Returns the per-episode final success flags [episodes, n_stages] (host numpy).
   """
   import numpy as np
   fn = batched_episode(env, blind, recorded)
-  keys = episode_keys(seed, episodes)
+  keys = episode_keys(seed, episodes, salt)
   out = []
   for start in range(0, episodes, chunk):
     k = keys[start:start + chunk]

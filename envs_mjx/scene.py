@@ -30,7 +30,7 @@ POSE_JOINTS = ("x", "y", "z", "rx", "ry", "rz")
 
 # Gripper geometry (metres).
 FINGER_TRAVEL = 0.045  # per finger: 0 = closed on the centre line, FINGER_TRAVEL = fully open
-PAD_HALF = (0.012, 0.02, 0.002)  # pad box half sizes in the pad frame: width, length, thickness
+PAD_HALF = (0.012, 0.02, 0.003)  # pad box half sizes in the pad frame: width, length, thickness
 HOME = {"left": (-0.25, -0.05, 0.25), "right": (0.25, -0.05, 0.25)}
 
 # Servo gains: translation [N/m], rotation [N m/rad], fingers [N/m]; force limits bound contact loads.

@@ -23,9 +23,10 @@ def make_batch(seed, cfg, batch=4):
             "contact": (np.arange(batch) % 2).astype(np.float32)}
 
 
-@pytest.mark.parametrize("variant", ["Ex0", "Ex3", "Ex5", "Ex7"])
+@pytest.mark.parametrize("variant", ["Ex3", "Ex7"])  # force6d (same path as marker2d) and vt_image
 def test_all_gradients_are_finite_and_reach_every_used_part(variant):
-    cfg = dataclasses.replace(TINY, variant=variant)
+    # adaLN-Zero gates are 0 at init, which blocks the gradient to the slow stream: use a random expert
+    cfg = dataclasses.replace(TINY, variant=variant, adaln_zero=False)
     params = policy.init(jax.random.key(0), cfg)
     (total, metrics), grads = jax.jit(jax.value_and_grad(policy.loss, has_aux=True), static_argnames="cfg")(
         params, make_batch(1, cfg), jax.random.key(1), cfg=cfg)
@@ -82,3 +83,11 @@ def test_a_tiny_batch_is_overfit():
     losses = np.asarray(jax.device_get(losses))
     assert np.all(np.isfinite(losses))
     assert losses[-10:].mean() * 10 <= losses[:3].mean(), (losses[:3], losses[-10:])
+
+
+def test_flow_times_follow_beta_1p5_1():
+    t = np.asarray(policy.sample_time(jax.random.key(0), 20000, TINY))
+    assert t.min() >= 0.001 and t.max() <= 1.0
+    # Beta(1.5, 1): mean 0.6, P(t < 0.5) = 0.5 ** 1.5
+    assert abs(t.mean() - (0.6 * 0.999 + 0.001)) < 0.01
+    assert abs((t < 0.5).mean() - 0.5**1.5) < 0.015

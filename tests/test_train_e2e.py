@@ -5,7 +5,11 @@ import json
 import os
 import sys
 
+import numpy as np
+
+from train import checkpoint
 from train import main as cli
+from train.trainer import load_policy
 from train.metrics import read_jsonl
 from train.synthetic import write_synthetic_shards
 
@@ -42,5 +46,17 @@ def test_tiny_run_writes_its_table(tmp_path, capsys):
     md = open(os.path.join(run, "eval", "eval.md")).read()
     assert "| finetune_Ex3 (Ex3) | zeros |" in md and "grasp ->" in md
     assert "### pick_place" in capsys.readouterr().out
+    # fine-tune init: pretrained weights copied, new tactile/gate params fresh, frozen slow stream unchanged,
+    # the action expert trained on from the pretrained values, the pretrained normalization stats reused
+    pre, ft = load_policy(os.path.join(run, "pretrain")), load_policy(os.path.join(run, "finetune_Ex3"))
+    p_pre, p_ft = checkpoint.flatten(pre.params), checkpoint.flatten(ft.params)
+    assert any(k.startswith("tactile_gate/") for k in p_ft) and not any(k.startswith("tactile_gate/") for k in p_pre)
+    for k, v in p_pre.items():
+        if k.startswith("slow/"):
+            np.testing.assert_array_equal(p_ft[k], v, err_msg=k)
+    assert any(not np.allclose(p_pre[k], p_ft[k]) for k in p_pre if k.startswith("expert/"))
+    np.testing.assert_array_equal(ft.stats.action_mean, pre.stats.action_mean)
+    fresh = json.load(open(os.path.join(run, "finetune_Ex3", "config.json")))["fresh_leaves"]
+    assert fresh and all(k.startswith(("tactile_encoder/", "tactile_gate/")) for k in fresh)
     timings = json.load(open(os.path.join(run, "timings.json")))
     assert {"pretrain", "finetune", "eval", "all"} <= set(timings)

@@ -1,6 +1,6 @@
 """Checkpoints in the training stage: save -> restore -> continue equals an uninterrupted run;
-a mismatched config or corrupt checkpoint is refused with a clear error; fine-tuning copies the
-pretrained weights into the new variant and keeps a frozen slow stream fixed."""
+a mismatched config or corrupt checkpoint is refused with a clear error. (Fine-tuning from the
+pretrained weights is checked on the end-to-end run's checkpoints, tests/test_train_e2e.py.)"""
 import os
 import sys
 
@@ -60,26 +60,3 @@ def test_resume_equals_uninterrupted_and_refuses_mismatch(demos, tmp_path):
 def _params_at(run, step):
     arrays, _ = checkpoint.load_flat(os.path.join(run, "ckpt", f"step_{step:07d}"))
     return {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")}
-
-
-def test_finetune_from_pretrained_keeps_weights_and_freezes_slow(demos, tmp_path):
-    mesh = sharding.make_mesh(1)
-    pre_cfg = policy.make_config("sim_small", "Ex0", **TINY)
-    tcfg = TrainConfig(steps=2, batch_size=4, lr=1e-2, warmup_steps=1)
-    pre = str(tmp_path / "pre")
-    train_stage(pre, pre_cfg, tcfg, DemoDataset(demos, tactile_format=None), mesh, progress=False)
-    init = load_policy(pre)
-    ft_cfg = policy.make_config("sim_small", "Ex3", **TINY)
-    ft = str(tmp_path / "ft")
-    # zero steps: the initial fine-tune params are the pretrained ones where shared, fresh elsewhere
-    train_stage(ft, ft_cfg, TrainConfig(steps=2, batch_size=4, freeze_slow=True, lr=1e-2, warmup_steps=1),
-                DemoDataset(demos, tactile_format="force6d"), mesh, init_from=init, progress=False)
-    p_pre, p_ft = checkpoint.flatten(init.params), _params(ft)
-    assert any(k.startswith("tactile_gate/") for k in p_ft) and not any(k.startswith("tactile_gate/") for k in p_pre)
-    for k, v in p_pre.items():
-        if k.startswith("slow/"):  # frozen: bit-identical after fine-tuning
-            np.testing.assert_array_equal(p_ft[k], v, err_msg=k)
-    moved = [k for k in p_pre if k.startswith("expert/") and not np.allclose(p_pre[k], p_ft[k])]
-    assert moved  # the action expert was trained from the pretrained values
-    # the fine-tune reuses the pretrained normalization stats
-    np.testing.assert_array_equal(load_policy(ft).stats.action_mean, init.stats.action_mean)

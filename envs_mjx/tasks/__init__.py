@@ -8,7 +8,7 @@ from envs_mjx.task import TaskSpec
 # Registry order = task_id in generated data.
 TASK_NAMES = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
 # Modules built by another helper; tolerated missing until they land (remove this set then).
-_OPTIONAL = {"wipe_vase", "unscrew_lid", "unzip_bag", "open_drawer"}
+_OPTIONAL = {"wipe_vase", "unscrew_lid", "unzip_bag"}
 
 _REGISTRY: dict[str, TaskSpec] = {}
 for _name in TASK_NAMES:

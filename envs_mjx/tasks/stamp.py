@@ -22,7 +22,7 @@ import numpy as np
 from envs_mjx import language, scripted, tactile
 from envs_mjx.task import Controller, TaskSpec, pad_normal, set_free, uniform
 
-F_LO, F_HI, F_MAX = 5.0, 9.0, 12.0  # N
+F_LO, F_HI, F_MAX = 5.5, 8.5, 11.0  # N
 F_TARGET = 0.5 * (F_LO + F_HI)
 DWELL = 8  # control steps in the band
 BASE_HALF = (0.03, 0.03, 0.012)
@@ -141,6 +141,7 @@ APPROACH_STEP = 0.0012  # m per control step while approaching
 SERVO_GAIN = 0.0005  # m per N of force error per control step
 SERVO_MAX = 0.002
 CONTACT_N = 1.0
+SPEED = np.array([1, 1, 1, 0.7, 0.7, 1, 1, 1, 0.7, 0.7, 0.7, 1, 1], np.float32)  # slower while carrying
 K_EFF_NOMINAL = 1.0 / (1.0 / STIFFNESS_NOMINAL + 1.0 / 2000.0)  # pad spring in series with the z servo
 
 
@@ -197,7 +198,7 @@ def controller(h):
     near_target = (phase == 7) & (jnp.abs(est - F_TARGET) < 0.3 * (F_HI - F_LO))
     settled = jnp.where(near_target, c["settled"] + 1, 0)
     c = {**c, "tare": tare, "z": jnp.where((phase == 6) | (phase == 7), z, z_hover), "settled": settled}
-    c = scripted.advance(c, goals, done, TIMEOUTS)
+    c = scripted.advance(c, goals, done, TIMEOUTS, SPEED)
     return c["cmd"], c
 
   def nominal_touch(c, state):

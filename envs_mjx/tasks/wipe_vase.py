@@ -4,7 +4,7 @@ wipes the vase's round belly from below the equator up towards the neck.
 Scene: two vases of distinct colours (the named one is the target, the other a visual distractor):
 a sphere belly and a capsule neck. The target vase slides on the table (planar slide joints with
 friction loss), so a wipe pushes it away unless the left gripper holds the neck. The sponge is a
-free capsule handle with a round foam tip (sphere) that touches the belly.
+free box handle with a round foam tip (sphere) that touches the belly.
 Hidden per env: the belly radius (R0 +- 5 mm, under one head-camera pixel) and the foam-vase
 friction (0.2-0.5). The servo in series with the foam makes ~850 N/m: a 5 mm radius error is a
 4 N force error, more than the wipe band [F_LO, F_HI] is wide, so the press depth must be found
@@ -39,8 +39,8 @@ NECK_R = 0.016
 NECK = (0.03, 0.13)  # neck capsule axis from/to heights above the belly centre
 HOLD_Z = BELLY_Z + 0.085  # left TCP height on the neck
 FOAM_R = 0.014
-HANDLE_R, HANDLE_HL = 0.016, 0.02  # capsule along x (capsule-pad contacts stay smooth in MJX)
-FOAM_X = -0.045  # foam centre in the sponge frame
+HANDLE_HALF = (0.02, 0.018, 0.015)
+FOAM_X = -0.032  # foam centre in the sponge frame
 SPONGE_MASS = 0.085
 SPONGE_OFFSET = np.array([0.22, 0.0], np.float32)  # sponge rest xy relative to the vase
 F_LO, F_HI, F_MAX, F_TARGET = 2.2, 4.0, 10.0, 3.0  # N
@@ -48,7 +48,7 @@ K_NOMINAL = 850.0  # N/m: press force per metre of commanded depth (servo + foam
 TH0, TH1 = np.deg2rad(-25.0), np.deg2rad(45.0)  # wiped elevation range
 N_CELLS = 8
 FRICTION = (0.2, 0.5)
-FOAM_SOLREF = (0.02, 1.0)  # foam-vase contact impedance (timeconst, dampratio)
+FOAM_SOLREF = (0.04, 1.5)  # foam-vase contact: soft and overdamped (timeconst, dampratio)
 SLOTS = np.array([[-0.02, 0.06], [0.06, 0.24]], np.float32)  # target / distractor vase places
 SWEEP_STEP = np.deg2rad(25.0) * 0.04  # rad per control step
 APPROACH_STEP = 0.001  # m per control step
@@ -66,10 +66,10 @@ def build(s):
         <geom name="{name}_belly" type="sphere" size="{R0}" mass="0.4"/>
         <geom name="{name}_neck" type="capsule" fromto="0 0 {NECK[0]} 0 0 {NECK[1]}" size="{NECK_R}" mass="0.05"/>
       </body>""")
+  hx, hy, hz = HANDLE_HALF
   s.add_body(f"""
-    <body name="sponge" pos="0 0 {HANDLE_R}"><freejoint name="sponge_free"/>
-      <geom name="sponge_handle" type="capsule" size="{HANDLE_R} {HANDLE_HL}" euler="0 1.5708 0"
-            rgba="0.9 0.8 0.2 1" mass="{SPONGE_MASS - 0.005}"/>
+    <body name="sponge" pos="0 0 {hz}"><freejoint name="sponge_free"/>
+      <geom name="sponge_handle" type="box" size="{hx} {hy} {hz}" rgba="0.9 0.8 0.2 1" mass="{SPONGE_MASS - 0.005}"/>
       <geom name="sponge_foam" type="sphere" size="{FOAM_R}" pos="{FOAM_X} 0 0" rgba="0.95 0.9 0.55 1" mass="0.005"/>
     </body>""")
   bm.add_stiff_pad_pairs(s, "vase_neck", "left", 1.0)
@@ -116,7 +116,7 @@ def _sponge_rest(params):
 
 
 def init_qpos(h, params, qpos):
-  return set_free(qpos, h.qadr("sponge_free"), bm.xyz(_sponge_rest(params), HANDLE_R))
+  return set_free(qpos, h.qadr("sponge_free"), bm.xyz(_sponge_rest(params), HANDLE_HALF[2]))
 
 
 def init_task_state(h):
@@ -126,15 +126,16 @@ def init_task_state(h):
 def stages(h, m, d, params, ts):
   f6 = tactile.force6d(m, d, h.pad_geoms)
   foam, belly, neck = h.geom("sponge_foam"), h.geom("vase_belly"), h.geom("vase_neck")
-  f = jnp.linalg.norm(tactile.pair_force(m, d, (foam,), (belly,)))
-  f_neck = jnp.linalg.norm(tactile.pair_force(m, d, (foam,), (neck,)))
   rel = d.geom_xpos[foam] - d.geom_xpos[belly]
+  normal = rel / jnp.maximum(jnp.linalg.norm(rel), 1e-6)
+  f = jnp.maximum(0.0, jnp.dot(tactile.pair_force(m, d, (foam,), (belly,)), normal))  # press, not drag
+  f_neck = jnp.linalg.norm(tactile.pair_force(m, d, (foam,), (neck,)))
   th = jnp.arctan2(rel[2], rel[0])
   cell = jnp.clip(jnp.floor((th - TH0) / (TH1 - TH0) * N_CELLS), 0, N_CELLS - 1).astype(jnp.int32)
   in_band = (f >= F_LO) & (f <= F_HI) & (rel[0] > 0)
   wiped = ts["wiped"].at[cell].set(ts["wiped"][cell] | in_band)
   failed = ts["failed"] | (f > F_MAX) | (f_neck > 0.5)
-  lifted = d.xpos[h.body("sponge")][2] > HANDLE_R + 0.02
+  lifted = d.xpos[h.body("sponge")][2] > HANDLE_HALF[2] + 0.02
   now = jnp.stack([bm.both_loaded(f6, "left"), bm.both_loaded(f6, "right") & lifted,
                    jnp.all(wiped[:N_CELLS // 2]) & ~failed, jnp.all(wiped) & ~failed])
   return now, {"wiped": wiped, "failed": failed, "force": f}
@@ -181,8 +182,8 @@ def controller(h):
     left_pre = bm.side_pose(bm.xyz(vase - jnp.array([0.10, 0.0]), HOLD_Z), 0.0)
     left_in = bm.side_pose(bm.xyz(vase - jnp.array([0.005, 0.0]), HOLD_Z), 0.0)
     left_hold = left_in.at[6].set(1.0)
-    r_above = scripted.pose7(bm.xyz(sponge, HANDLE_R + 0.08), 0.0, 0.0)
-    r_at = scripted.pose7(bm.xyz(sponge, HANDLE_R), 0.0, 0.0)
+    r_above = scripted.pose7(bm.xyz(sponge, HANDLE_HALF[2] + 0.08), 0.0, 0.0)
+    r_at = scripted.pose7(bm.xyz(sponge, HANDLE_HALF[2]), 0.0, 0.0)
     r_lift = scripted.pose7(bm.xyz(sponge, 0.135), 0.0, 1.0)
     r_wipe = scripted.pose7(wipe_tcp, 0.0, 1.0)
     goals = jnp.stack([bm.two_arm_goal(left_pre, r_above), bm.two_arm_goal(left_in, r_at),

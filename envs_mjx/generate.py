@@ -1,0 +1,93 @@
+"""Scripted demonstrations to disk: vmap x scan rollouts, chunked, sharded, with a manifest.
+
+    python -m envs_mjx.generate --task NAME|all --episodes N --seed S --out DIR [--chunk 32]
+
+Layout (docs/interfaces.md): DIR/manifest.json and DIR/<task>_<k>.npz, one shard per chunk, each
+array with a leading [n_episodes, T] (or [n_episodes]). Deterministic for a seed: episode i of a
+task always gets the key fold_in(fold_in(PRNGKey(seed), task_id), i), whatever the chunking.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+FRAME_FIELDS = ("images", "state", "action", "force6d", "marker2d", "vt_image", "contact", "stage", "success")
+
+
+def _shard_arrays(states, frames, task_id: int) -> dict:
+  out = {k: np.asarray(frames[k]) for k in FRAME_FIELDS}
+  out["stage"] = out["stage"].astype(np.int32)
+  out["success"] = out["success"].astype(bool)
+  out["instruction"] = np.asarray(states.obs["instruction"]).astype(np.int32)
+  out["task_id"] = np.full((out["state"].shape[0],), task_id, np.int32)
+  return out
+
+
+def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_size: int = 32,
+             horizon: int | None = None, progress: bool = True) -> dict:
+  """Write shards + manifest for `tasks`; returns the manifest."""
+  import envs_mjx
+  from envs_mjx import rollout
+  import envs_mjx.tasks as tasks_lib
+  from tqdm import tqdm
+
+  os.makedirs(out, exist_ok=True)
+  specs = [tasks_lib.get(t) for t in tasks]
+  horizon = horizon or max(s.horizon for s in specs)
+  manifest = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "horizon": horizon,
+              "control_dt": envs_mjx.CONTROL_DT, "image_size": image_size, "fields": {}, "tokenizer": None,
+              "shards": [], "stage_names": {}, "task_ids": {}, "instructions": {}}
+  bar = tqdm(total=episodes * len(tasks), unit="ep", disable=not progress)
+  for name in tasks:
+    env = envs_mjx.make(name, image_size=image_size, horizon=horizon)
+    tid = tasks_lib.task_id(name)
+    manifest["stage_names"][name] = list(env.stage_names)
+    manifest["task_ids"][name] = tid
+    manifest["instructions"][name] = list(env.spec.sentences)
+    manifest["tokenizer"] = env.tokenizer.to_dict()
+
+    def write(start, states, frames, name=name, tid=tid):
+      arrays = _shard_arrays(states, frames, tid)
+      k = start // chunk
+      fname = f"{name}_{k}.npz"
+      np.savez(os.path.join(out, fname), **arrays)
+      manifest["shards"].append({"file": fname, "task": name, "episodes": int(arrays["task_id"].shape[0])})
+      for f, a in arrays.items():
+        lead = 1 if f in ("instruction", "task_id") else 2
+        manifest["fields"][f] = {"shape": list(a.shape[lead:]), "dtype": str(a.dtype)}
+      bar.update(arrays["task_id"].shape[0])
+      bar.set_postfix(task=name)
+
+    rollout.run_chunked(env, seed, episodes, min(chunk, episodes), recorded=True, on_chunk=write, salt=tid)
+  bar.close()
+  with open(os.path.join(out, "manifest.json"), "w") as f:
+    json.dump(manifest, f, indent=1)
+  return manifest
+
+
+def main(argv=None) -> int:
+  import envs_mjx
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--task", required=True, help=f"'all' or one of: {', '.join(envs_mjx.tasks())}")
+  p.add_argument("--episodes", type=int, default=64, help="per task")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", required=True)
+  p.add_argument("--chunk", type=int, default=32, help="envs per batch (bounds memory)")
+  p.add_argument("--image-size", type=int, default=32)
+  p.add_argument("--horizon", type=int, default=None, help="control steps (default: the longest task's)")
+  a = p.parse_args(argv)
+  tasks = list(envs_mjx.tasks()) if a.task == "all" else [a.task]
+  for t in tasks:
+    if t not in envs_mjx.tasks():
+      p.error(f"unknown task {t!r}; valid tasks: {', '.join(envs_mjx.tasks())}")
+  m = generate(tasks, a.episodes, a.seed, a.out, a.chunk, a.image_size, a.horizon)
+  print(f"wrote {len(m['shards'])} shards for {', '.join(tasks)} to {a.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
