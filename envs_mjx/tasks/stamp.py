@@ -36,8 +36,14 @@ STIFFNESS_NOMINAL = 2200.0
 OFFSET = 0.006  # m, hidden height offset range (+-)
 TRAY_HALF = 0.05
 SLOTS = np.array([[x, y] for y in (0.03, 0.19) for x in (-0.14, 0.02, 0.18)], np.float32)
-GRIP_TCP_Z = BASE_HALF[2] + HANDLE_Z  # TCP height when grasping the resting stamp's handle
-FACE_BELOW_TCP = HANDLE_Z + BASE_HALF[2]  # stamp face below the TCP in the grasp
+# The stamp face touches through four small rubber feet (spheres) under the base corners:
+# sphere-box contacts stay smooth where a face-on box-box contact chatters between contact sets.
+FOOT_R = 0.004
+FOOT_XY = 0.024
+REST_Z = BASE_HALF[2] + FOOT_R  # body origin height when the stamp stands on the table
+GRIP_TCP_Z = REST_Z + HANDLE_Z  # TCP height when grasping the resting stamp's handle
+FACE_BELOW_TCP = HANDLE_Z + REST_Z  # stamp face (feet bottom) below the TCP in the grasp
+FEET = tuple(f"stamp_foot{i}" for i in range(4))
 
 
 def build(s):
@@ -48,8 +54,12 @@ def build(s):
       <geom name="stamp_base" type="box" size="{bx} {by} {bz}" mass="{STAMP_MASS * 0.7}"/>
       <geom name="stamp_handle" type="box" size="{hx} {hy} {hz}" pos="0 0 {HANDLE_Z}" mass="{STAMP_MASS * 0.3}"
             rgba="0.45 0.3 0.2 1"/>
+      {"".join(f'<geom name="stamp_foot{i}" type="sphere" size="{FOOT_R}" group="3" mass="0.001"'
+               f' pos="{sx * FOOT_XY} {sy * FOOT_XY} {-bz}"/>'
+               for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))))}
     </body>""")
-  s.add_pair("stamp_base", "table", friction=(0.8,))
+  for foot in FEET:
+    s.add_pair(foot, "table", friction=(0.8,))
   # condim 4: torsional friction keeps the hanging stamp from pivoting about the grasp axis.
   s.add_pad_pairs("stamp_handle", arms=("right",), friction=(1.2, 1.2, 0.01, 0.0001, 0.0001), condim=4)
   qx, qy, qz = SQUARE_HALF
@@ -60,7 +70,8 @@ def build(s):
                damping="8" armature="0.5"/>
         <geom name="square{i}" type="box" size="{qx} {qy} {qz}" pos="0 0 {qz}" mass="0.05"/>
       </body>""")
-    s.add_pair("stamp_base", f"square{i}", friction=(0.8,))
+    for foot in FEET:
+      s.add_pair(foot, f"square{i}", friction=(0.8,))
   s.add_body(f'<body name="tray" pos="0 0 0"><geom name="tray" type="box" size="{TRAY_HALF} {TRAY_HALF} 0.0015"'
              f' pos="0 0 0.0015" rgba="0.5 0.5 0.52 1"/></body>')
 
@@ -95,7 +106,7 @@ def apply(h, m, params):
 
 
 def init_qpos(h, params, qpos):
-  pos = jnp.concatenate([params["stamp_xy"], jnp.array([BASE_HALF[2]])])
+  pos = jnp.concatenate([params["stamp_xy"], jnp.array([REST_Z])])
   return set_free(qpos, h.qadr("stamp_free"), pos, params["stamp_yaw"])
 
 
@@ -105,8 +116,8 @@ def init_task_state(h):
 
 def press_force(h, m, d, params):
   """Normal force of the target pad on the stamp face (N)."""
-  fs = jnp.stack([tactile.pair_force(m, d, (h.geom("stamp_base"),), (h.geom(f"square{i}"),))[2]
-                  for i in range(3)])
+  feet = tuple(h.geom(f) for f in FEET)
+  fs = jnp.stack([tactile.pair_force(m, d, feet, (h.geom(f"square{i}"),))[2] for i in range(3)])
   return fs[params["target"]]
 
 
@@ -118,7 +129,7 @@ def _pads_on_stamp(h, m, d):
 def stages(h, m, d, params, ts):
   p = d.xpos[h.body("stamp")]
   held = jnp.all(_pads_on_stamp(h, m, d) > tactile.CONTACT_THRESHOLD)
-  grasp = held & (p[2] > BASE_HALF[2] + 0.03)
+  grasp = held & (p[2] > REST_Z + 0.03)
   f = press_force(h, m, d, params)
   centred = jnp.all(jnp.abs(p[:2] - params["square_xy"][params["target"]]) < 0.03)
   in_band = (f >= F_LO) & (f <= F_HI) & centred
@@ -126,7 +137,7 @@ def stages(h, m, d, params, ts):
   peak = jnp.maximum(ts["peak"], f)
   stamped = (dwell >= DWELL) & (peak <= F_MAX)
   on_tray = jnp.all(jnp.abs(p[:2] - params["tray_xy"]) < TRAY_HALF)
-  place = on_tray & (p[2] < BASE_HALF[2] + 0.01) & ~jnp.any(_pads_on_stamp(h, m, d) > 0.2)
+  place = on_tray & (p[2] < REST_Z + 0.01) & ~jnp.any(_pads_on_stamp(h, m, d) > 0.2)
   return jnp.stack([grasp, stamped, place]), {"dwell": dwell, "peak": peak, "force": f}
 
 
@@ -141,7 +152,7 @@ APPROACH_STEP = 0.0012  # m per control step while approaching
 SERVO_GAIN = 0.0005  # m per N of force error per control step
 SERVO_MAX = 0.002
 CONTACT_N = 1.0
-SPEED = np.array([1, 1, 1, 0.7, 0.7, 1, 1, 1, 0.7, 0.7, 0.7, 1, 1], np.float32)  # slower while carrying
+SPEED = np.array([1, 1, 1, 0.8, 0.8, 1, 1, 1, 0.8, 0.8, 0.8, 1, 1], np.float32)  # slower while carrying
 K_EFF_NOMINAL = 1.0 / (1.0 / STIFFNESS_NOMINAL + 1.0 / 2000.0)  # pad spring in series with the z servo
 
 
@@ -219,4 +230,4 @@ def controller(h):
 SPEC = TaskSpec(
     name="stamp", stage_names=("grasp", "stamp", "place"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, init_task_state=init_task_state, stages=stages,
-    controller=controller, contact_stage=1, acting_pads=(False, False, True, True), horizon=160)
+    controller=controller, contact_stage=1, acting_pads=(False, False, True, True), horizon=200)
