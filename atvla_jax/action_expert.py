@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from atvla_jax.attention import head_major
 from atvla_jax.config import Config
 from atvla_jax.dit_block import N_MODULATIONS, dit_block, init_dit_block
 from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
@@ -38,8 +39,11 @@ def time_conditioning(params: dict, t: jax.Array, cfg: Config) -> tuple[jax.Arra
 
 
 def layer_caches(cache: SlowCache) -> list[tuple[jax.Array, jax.Array]]:
-    """Split the cache into per-layer (keys, values) `[B, T, Hkv, Dh]` (done once, outside the Euler loop)."""
-    return [(cache.keys[i], cache.values[i]) for i in range(cache.keys.shape[0])]
+    """Split the cache into per-layer head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`).
+
+    Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache.
+    """
+    return [head_major(cache.keys[i], cache.values[i]) for i in range(cache.keys.shape[0])]
 
 
 def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.Array, final_mod: jax.Array,
@@ -47,7 +51,7 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
     """Predict the flow velocity.
 
     cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
-    `[B or 1, 2, D]`, layers_kv per layer (keys, values) `[B, T, Hkv, Dh]` (`layer_caches`), mask `[B, T]`.
+    `[B or 1, 2, D]`, layers_kv per layer (keys_t, values) from `layer_caches`, mask `[B, T]`.
     Returns v `[B, H, A]` f32 (and cross-attention weights `[L, B, Hq, 1+H, T]` if `return_weights`).
     """
     dtype = jnp.dtype(cfg.dtype)

@@ -29,10 +29,11 @@ def init_cross_attention(key, cfg: Config) -> dict:
                           with_kv=False)
 
 
-def cross_attention(params: dict, x: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array):
-    """Expert tokens `x [B, S, D]` attend to one layer's cache (`[B, T, Hkv, Dh]`, mask `[B, T]`).
+def cross_attention(params: dict, x: jax.Array, keys_t: jax.Array, values: jax.Array, mask: jax.Array):
+    """Expert tokens `x [B, S, D]` attend to one layer's cache, head-major (`attention.head_major`):
+    keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`, mask `[B, T]`.
 
     Returns `([B, S, D], weights [B, Hq, S, T])`.
     """
-    out, weights = attend(project_q(params, x), keys.astype(x.dtype), values.astype(x.dtype), mask)
+    out, weights = attend(project_q(params, x), keys_t.astype(x.dtype), values.astype(x.dtype), mask)
     return project_out(params, out), weights

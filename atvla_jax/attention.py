@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.layers import init_dense
+from atvla_jax.layers import init_dense, normal
 
 NEG_INF = -1e30
 
@@ -20,25 +20,31 @@ def init_attention(key, d_model: int, heads: int, kv_heads: int, head_dim: int, 
     n = heads + 2 * kv_heads if with_kv else heads
     return {
         ("qkv" if with_kv else "q"): init_dense(kq, d_model, (n, head_dim), bias=False),
-        "o": {"w": jax.random.normal(ko, (heads, head_dim, d_model), jnp.float32) / (heads * head_dim) ** 0.5},
+        "o": {"w": normal(ko, (heads, head_dim, d_model), (heads * head_dim) ** -0.5)},
     }
 
 
-def attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None):
-    """Softmax attention with grouped KV heads.
+def attend(q: jax.Array, k_t: jax.Array, v: jax.Array, mask: jax.Array | None = None):
+    """Softmax attention with grouped KV heads, in head-major layouts that need no weight or cache copies.
 
-    q `[B, S, Hq, Dh]`, k and v `[B, T, Hkv, Dh]`, mask `[B, T]` (True = attend) or None.
-    Returns the output `[B, S, Hq, Dh]` and the weights `[B, Hq, S, T]` (f32).
+    q `[B, S, Hq, Dh]`, keys transposed `k_t [B, Hkv, Dh, T]`, values `v [B, Hkv, T, Dh]`, mask `[B, T]`
+    (True = attend) or None. Returns the output `[B, S, Hq * Dh]` (ready for the output projection) and the
+    weights `[B, Hq, S, T]` (f32).
     """
     b, s, hq, dh = q.shape
-    hkv = k.shape[2]
-    qg = q.reshape(b, s, hkv, hq // hkv, dh)
-    logits = jnp.einsum("bskgd,btkd->bkgst", qg, k, preferred_element_type=jnp.float32) * dh**-0.5
+    hkv = k_t.shape[1]
+    qg = q.reshape(b, s, hkv, hq // hkv, dh).transpose(0, 2, 3, 1, 4)  # [B, Hkv, G, S, Dh]
+    logits = jnp.einsum("bkgsd,bkdt->bkgst", qg, k_t, preferred_element_type=jnp.float32) * dh**-0.5
     if mask is not None:
         logits = jnp.where(mask[:, None, None, None, :], logits, NEG_INF)
     weights = jax.nn.softmax(logits, axis=-1)
-    out = jnp.einsum("bkgst,btkd->bskgd", weights.astype(v.dtype), v)
-    return out.reshape(b, s, hq, dh), weights.reshape(b, hq, s, -1)
+    out = jnp.einsum("bkgst,bktd->bkgsd", weights.astype(v.dtype), v)  # [B, Hkv, G, S, Dh]
+    return out.transpose(0, 3, 1, 2, 4).reshape(b, s, hq * dh), weights.reshape(b, hq, s, -1)
+
+
+def head_major(k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Keys and values `[B, T, Hkv, Dh]` -> (`k_t [B, Hkv, Dh, T]`, `v [B, Hkv, T, Dh]`), as `attend` reads them."""
+    return k.transpose(0, 2, 3, 1), v.transpose(0, 2, 1, 3)
 
 
 def project_q(params: dict, x: jax.Array) -> jax.Array:
@@ -54,12 +60,13 @@ def project_qkv(params: dict, x: jax.Array, kv_heads: int):
 
 
 def project_out(params: dict, o: jax.Array) -> jax.Array:
-    """`[B, S, Hq, Dh] -> [B, S, M]`."""
-    return jnp.einsum("bshd,hdm->bsm", o, params["o"]["w"].astype(o.dtype))
+    """`[B, S, Hq * Dh] -> [B, S, M]` (a plain matmul: the `[Hq, Dh, M]` weight is reshaped, never copied)."""
+    w = params["o"]["w"]
+    return jnp.einsum("bsj,jm->bsm", o, w.reshape(-1, w.shape[-1]).astype(o.dtype))
 
 
 def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None):
     """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys) -> `[B, S, M]`."""
     q, k, v = project_qkv(params, x, kv_heads)
-    out, _ = attend(q, k, v, mask)
+    out, _ = attend(q, *head_major(k, v), mask)
     return project_out(params, out)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from atvla_jax.adaptive_cross_attention import cross_attention, init_cross_attention
 from atvla_jax.attention import init_attention, self_attention
 from atvla_jax.config import Config
-from atvla_jax.layers import init_mlp, layer_norm, mlp
+from atvla_jax.layers import init_mlp, layer_norm, mlp, normal
 
 N_MODULATIONS = 9  # (shift, scale, gate) x (self-attention, cross-attention, MLP)
 
@@ -23,7 +23,7 @@ def init_dit_block(key, cfg: Config) -> dict:
     d = cfg.expert_width
     modulation = jnp.zeros((N_MODULATIONS, d), jnp.float32)
     if not cfg.adaln_zero:
-        modulation = jax.random.normal(kmod, (N_MODULATIONS, d), jnp.float32) * 0.5
+        modulation = normal(kmod, (N_MODULATIONS, d), 0.5)
     return {
         "self_attn": init_attention(ks, d, cfg.expert_heads, cfg.expert_kv_heads, cfg.expert_head_dim),
         "cross_attn": init_cross_attention(kc, cfg),
@@ -40,8 +40,8 @@ def dit_block(params: dict, x: jax.Array, time_mod: jax.Array, keys: jax.Array, 
               mask: jax.Array, cfg: Config, *, return_weights: bool = False):
     """One block.
 
-    x `[B, S, D]` (S = 1 + H), time_mod `[B or 1, 9, D]` (shared time modulation), keys/values of this
-    layer `[B, T, Hkv, Dh]`, mask `[B, T]`. Returns `[B, S, D]` (and cross-attention weights `[B, Hq, S, T]`).
+    x `[B, S, D]` (S = 1 + H), time_mod `[B or 1, 9, D]` (shared time modulation), this layer's cache
+    head-major (keys `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), mask `[B, T]`. Returns `[B, S, D]` (and cross-attention weights `[B, Hq, S, T]`).
     """
     mod = (time_mod + params["modulation"]).astype(x.dtype)
     shift1, scale1, gate1, shift2, scale2, gate2, shift3, scale3, gate3 = (mod[:, i] for i in range(N_MODULATIONS))

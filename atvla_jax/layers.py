@@ -3,12 +3,27 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+
+def normal(key, shape, scale: float = 1.0) -> jax.Array:
+    """N(0, scale^2) f32 weights of `shape`, reproducible from `key`.
+
+    With a concrete key the draw happens on the host in numpy: eager init then compiles nothing (drawing
+    every leaf with jax.random costs one XLA compile per shape, tens of seconds on 2 CPU cores). Under
+    tracing (`jax.eval_shape`, `jax.jit`) it falls back to `jax.random.normal`.
+    """
+    try:
+        seed = np.asarray(jax.random.key_data(key)).ravel()
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return jax.random.normal(key, shape, jnp.float32) * scale
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape, np.float32) * np.float32(scale))
 
 
 def init_dense(key, d_in: int, d_out, *, bias: bool = True, scale: float = 1.0) -> dict:
     """A dense layer `x @ w + b`; `d_out` may be a tuple (e.g. `(heads, head_dim)`)."""
     out = (d_out,) if isinstance(d_out, int) else tuple(d_out)
-    params = {"w": jax.random.normal(key, (d_in, *out), jnp.float32) * (scale / d_in**0.5)}
+    params = {"w": normal(key, (d_in, *out), scale / d_in**0.5)}
     if bias:
         params["b"] = jnp.zeros(out, jnp.float32)
     return params
@@ -49,7 +64,7 @@ def mlp(params: dict, x: jax.Array) -> jax.Array:
 
 
 def init_embedding(key, n: int, d: int, scale: float = 0.02) -> jax.Array:
-    return jax.random.normal(key, (n, d), jnp.float32) * scale
+    return normal(key, (n, d), scale)
 
 
 def sinusoidal_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:

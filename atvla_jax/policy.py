@@ -31,7 +31,10 @@ __all__ = ["SlowCache", "init", "slow_stream", "fast_stream", "policy_apply", "l
 
 
 def init(key, cfg: Config) -> dict:
-    """Random params (f32) as a nested dict; only the parts the variant uses are created."""
+    """Random params (f32) as a nested dict; only the parts the variant uses are created.
+
+    Weights are drawn on the host (see `layers.normal`); `jax.eval_shape(init, key, cfg)` gives shapes only.
+    """
     ks, kc, kst, ke, kt, kg = jax.random.split(key, 6)
     params = {
         "slow": init_slow_stream(ks, cfg),
@@ -46,6 +49,7 @@ def init(key, cfg: Config) -> dict:
     return params
 
 
+
 def cast_params(params: dict, dtype) -> dict:
     """All floating leaves cast to `dtype` (e.g. bf16 weights for serving)."""
     return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
@@ -53,7 +57,7 @@ def cast_params(params: dict, dtype) -> dict:
 
 def param_counts(params: dict) -> dict:
     """Parameter counts: total, slow stream (incl. the SlowCache projections), action expert + fast encoders."""
-    count = lambda tree: sum(int(x.size) for x in jax.tree.leaves(tree))
+    count = lambda tree: sum(int(x.size) for x in jax.tree.leaves(tree))  # noqa: E731
     slow = count(params["slow"]) + count(params["cache_projection"])
     return {"total": count(params), "slow_stream": slow, "vision": count(params["slow"]["vision"]),
             "fast_stream": count(params) - slow, "action_expert": count(params["expert"])}

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from atvla_jax.config import Config
-from atvla_jax.layers import init_layer_norm, layer_norm
+from atvla_jax.layers import init_layer_norm, layer_norm, normal
 
 
 class SlowCache(NamedTuple):
@@ -27,8 +27,8 @@ def init_cache_projection(key, cfg: Config) -> dict:
     scale = cfg.slow_width**-0.5
     return {
         "norm": init_layer_norm(cfg.slow_width),
-        "k": jax.random.normal(kk, shape, jnp.float32) * scale,
-        "v": jax.random.normal(kv, shape, jnp.float32) * scale,
+        "k": normal(kk, shape, scale),
+        "v": normal(kv, shape, scale),
     }
 
 

@@ -204,7 +204,7 @@ def test_variants_follow_paper_table_3():
 
 def test_go1_is_go1_sized():
     cfg = config.get("go1")
-    shapes = jax.eval_shape(lambda k: policy.init(k, cfg), jax.random.key(0))
+    shapes = jax.eval_shape(policy.init, jax.random.key(0), cfg)
     counts = policy.param_counts(shapes)
     assert 1.8e9 < counts["slow_stream"] < 2.4e9
     assert 0.25e9 < counts["vision"] < 0.35e9

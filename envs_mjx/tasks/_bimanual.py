@@ -16,6 +16,7 @@ from envs_mjx import language, scene as scene_lib, scripted
 
 STIFF_SOLREF = (0.004, 1.0)  # pad-object pairs: hard contact, so friction holds like Coulomb
 STIFF_SOLIMP = (0.99, 0.999, 0.001)
+FIRM_SOLIMP = (0.95, 0.99, 0.001)  # for light free bodies: 0.999 is ill-conditioned in float32
 HOLD_N = 1.0  # N per pad: the pad counts as holding the object
 NOMINAL_GRASP_N = 10.0  # N per pad the blind twin assumes once a full grip has closed
 SIDE_PITCH = -np.pi / 2  # gripper pitch with the fingers pointing +x (closing along y)
@@ -27,10 +28,10 @@ def add_stiff_pad_pairs(s, geom: str, arm: str, friction: float) -> None:
   s.add_pad_pairs(geom, arms=(arm,), friction=(friction,), solref=STIFF_SOLREF)
 
 
-def stiffen(h, m, pairs):
-  """`m` with `STIFF_SOLIMP` on the given pair indices (the builder's pairs take no solimp)."""
+def stiffen(h, m, pairs, solimp=STIFF_SOLIMP):
+  """`m` with `solimp` on the given pair indices (the builder's pairs take no solimp)."""
   idx = jnp.asarray(pairs, jnp.int32)
-  return m.replace(pair_solimp=m.pair_solimp.at[idx, :3].set(jnp.asarray(STIFF_SOLIMP)))
+  return m.replace(pair_solimp=m.pair_solimp.at[idx, :3].set(jnp.asarray(solimp, jnp.float32)))
 
 
 def colours_and_instruction(h, key, task: str, target_geoms, distractor_geoms):

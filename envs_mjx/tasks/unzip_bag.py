@@ -2,8 +2,8 @@
 hidden curved track.
 
 Scene: two flat bags of distinct colours (the named one is the target, the other a visual
-distractor). The target bag slides on the table (planar slide joints with friction loss), so a
-pull drags it unless the left gripper holds its fin. The zipper pull (a small round tab) rides on
+distractor). The target bag slides on the table along the pull (a slide joint with friction
+loss), so a pull drags it unless the left gripper holds its fin. The zipper pull (a small round tab) rides on
 a circular-arc track under the flap: a hinge about the arc centre (arc length = progress, with
 friction loss = the zipper's drag) and a stiff radial spring (the lateral play of the slider).
 Hidden per env: the track's start heading (+-0.4 rad), its curvature (2.5-6 1/m, either sign)
@@ -37,7 +37,7 @@ P0 = np.array([-0.07, 0.0], np.float32)  # pull start in the bag frame
 TAB_R, TAB_HL = 0.007, 0.012
 TAB_Z = 0.045  # tab centre height above the table
 L = 0.12  # zipper length (m of arc)
-K_LAT, F_JAM = 2000.0, 3.0  # slider lateral stiffness (N/m) and jam force (N)
+K_LAT, F_JAM = 2000.0, 2.5  # slider lateral stiffness (N/m) and jam force (N)
 HEADING = 0.4  # rad, hidden start heading range (+-)
 CURVATURE = (2.5, 6.0)  # 1/m, hidden, random sign
 DRAG = (1.0, 2.5)  # N, hidden
@@ -63,7 +63,6 @@ def build(s):
           </body>
         </body>"""
   for name, inner in (("bag", '<joint name="bag_x" type="slide" axis="1 0 0" damping="20" frictionloss="2"/>'
-                              '<joint name="bag_y" type="slide" axis="0 1 0" damping="20" frictionloss="2"/>'
                        + slider), ("bag_other", "")):
     s.add_body(f"""
       <body name="{name}" pos="0 0 {bz}">

@@ -108,7 +108,7 @@ def apply(h, m, params):
   fr = m.pair_friction.at[foam, :2].set(params["friction"])
   sr = m.pair_solref.at[foam].set(params["foam_solref"])
   m = m.replace(body_pos=pos, geom_size=size, geom_rbound=rbound, pair_friction=fr, pair_solref=sr)
-  return bm.stiffen(h, m, _pad_pairs(h))
+  return bm.stiffen(h, m, _pad_pairs(h), bm.FIRM_SOLIMP)  # the sponge is a light free body
 
 
 def _sponge_rest(params):
