@@ -1,17 +1,21 @@
 """stamp: right gripper grasps the stamp, presses it on the named square in a force band for a
 dwell without exceeding F_max, then places it on the tray.
 
-Scene: a stamp (box base = the stamp face, box handle), three coloured ink pads ("squares": the
-named one is the target, the others are distractors) and a grey tray. Each ink pad is compliant:
-a box on a vertical slide joint with a spring (gravity compensated). Hidden per env: the target
-pad's spring stiffness (400-4000 N/m) and a sub-pixel height offset of its surface (+-5 mm; one
-head-camera pixel is ~2.5 cm). A press of the right force therefore needs a depth that vision
-cannot give; the pads' shear (the stamp pushed up in the grasp) reads the press force directly.
+Scene: a stamp (box base with four small rubber feet = the stamp face, box handle), three coloured
+ink pads ("squares": the named one is the target, the others are distractors) and a grey tray.
+Each ink pad is compliant: a box on a vertical slide joint with a spring (gravity compensated).
+Hidden per env: the target pad's spring stiffness (log-uniform 600-8000 N/m) and a height
+offset of its surface (uniform +-6 mm; one head-camera pixel is ~2.8 cm at the table). In series
+with the gripper's z servo (2000 N/m) the force a given depth produces varies ~4x and its onset
+by +-6 mm, so no fixed depth lands in the band; the right pads feel the press directly as the
+stamp is pushed up in the grasp (the axial load, tared while the stamp hangs free).
 
 Sub-stages: grasp (stamp lifted >= 3 cm while both right pads touch it) -> stamp (stamp face on
-the target pad, centred within 3 cm, with the press force in [F_LO, F_HI] for DWELL consecutive
-control steps, and never above F_MAX; forces sampled once per 0.04 s control step) -> place
-(stamp resting on the tray, released).
+the target pad, centred within 3 cm, with the press force in [F_LO, F_HI] = [6, 8] N for DWELL = 8
+consecutive control steps, and never above F_MAX = 10.5 N; forces sampled once per 0.04 s
+control step) -> place (stamp resting on the tray, released).
+Blind twin: its nominal touch assumes the nominal pad (2200 N/m, no offset), so it presses to
+the depth that would give 7 N on the nominal pad and holds there.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ import numpy as np
 from envs_mjx import language, scripted, tactile
 from envs_mjx.task import Controller, TaskSpec, pad_normal, set_free, uniform
 
-F_LO, F_HI, F_MAX = 5.5, 8.5, 11.0  # N
+F_LO, F_HI, F_MAX = 6.0, 8.0, 10.5  # N
 F_TARGET = 0.5 * (F_LO + F_HI)
 DWELL = 8  # control steps in the band
 BASE_HALF = (0.03, 0.03, 0.012)
