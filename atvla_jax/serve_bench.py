@@ -38,28 +38,32 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def percentiles(times_s):
+def percentiles(timed):
+    """Wall-time percentiles (ms) and the mean process CPU time per call (ms; on a shared CPU host, wall
+    p50 well above it means the benchmark was descheduled by other load)."""
     import numpy as np
 
+    times_s, cpu_s = timed
     ms = np.asarray(times_s) * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90)),
             "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()), "min_ms": float(ms.min()),
-            "n": int(ms.size)}
+            "cpu_ms_per_call": cpu_s / len(times_s) * 1e3, "n": int(ms.size)}
 
 
 def time_calls(fn, arg_sets, warmup, iters):
-    """Wall time per call of `fn(*args)` (block_until_ready), cycling through `arg_sets`."""
+    """(wall times per call, total process CPU s) of `fn(*args)` with block_until_ready, cycling `arg_sets`."""
     import jax
 
     for i in range(warmup):
         jax.block_until_ready(fn(*arg_sets[i % len(arg_sets)]))
     times = []
+    cpu0 = time.process_time()
     for i in range(iters):
         args = arg_sets[i % len(arg_sets)]
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
-    return times
+    return times, time.process_time() - cpu0
 
 
 def measure_bandwidth(device_kind: str):
@@ -70,7 +74,7 @@ def measure_bandwidth(device_kind: str):
     n = (1 << 28) if device_kind == "gpu" else (1 << 24)  # 1 GiB on GPU, 64 MiB on CPU
     x = jnp.ones((n,), jnp.float32)
     f = jax.jit(lambda x: jnp.sum(x))
-    times = time_calls(f, [(x,)], 3, 20)
+    times, _ = time_calls(f, [(x,)], 3, 20)
     return 4 * n / sorted(times)[len(times) // 2]
 
 
@@ -82,7 +86,7 @@ def measure_matmul_rate(device_kind: str, dtype):
     n, reps = (8192, 8) if device_kind == "gpu" else (1024, 4)
     a = jnp.ones((n, n), dtype) * 0.001
     f = jax.jit(lambda a: jax.lax.fori_loop(0, reps, lambda i, x: (x @ a).astype(dtype), a))
-    times = time_calls(f, [(a,)], 2, 10)
+    times, _ = time_calls(f, [(a,)], 2, 10)
     return 2 * n**3 * reps / sorted(times)[len(times) // 2]
 
 
@@ -189,7 +193,8 @@ def run(args):
         "fused": percentiles(time_calls(fused_fn, list(zip(slow_in, fast_in, keys)), args.warmup, args.iters)),
     }
     for k, v in latency.items():
-        print(f"[serve_bench] {k:5s} p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f}  p99 {v['p99_ms']:.3f}", flush=True)
+        print(f"[serve_bench] {k:5s} p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f}  p99 {v['p99_ms']:.3f}  "
+              f"min {v['min_ms']:.3f}  cpu/call {v['cpu_ms_per_call']:.3f}", flush=True)
     memory = peak_memory(device)
 
     # floors from rates measured now, on this device
@@ -216,6 +221,7 @@ def run(args):
     result = {
         "config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",
         "n_devices": jax.device_count(), "host": platform.node(), "cpu_count": os.cpu_count(),
+        "load_average_1_5_15": list(os.getloadavg()),
         "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
         "unroll_steps": cfg.unroll_steps, "xla_flags": os.environ.get("XLA_FLAGS", ""), "iters": args.iters,
         "param_counts": counts, "init_s": init_s, "compile_s": compile_s, "latency": latency,
@@ -231,13 +237,15 @@ def run(args):
           f"{cfg.flow_steps} flow steps, jax {jax.__version__}")
     print("params: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in counts.items()))
     print(f"measured: read bandwidth {bandwidth / 1e9:.1f} GB/s, matmul {matmul_rate / 1e12:.3f} TFLOP/s; "
-          f"peak memory {memory['peak_bytes'] / 2**20:.0f} MiB ({memory['source']})")
-    print(f"{'stream':6s} {'compile s':>9s} {'p50 ms':>9s} {'p90 ms':>9s} {'p99 ms':>9s} {'floor ms':>9s} "
-          f"{'(bytes)':>9s} {'(flops)':>9s}")
+          f"peak memory {memory['peak_bytes'] / 2**20:.0f} MiB ({memory['source']}); "
+          f"host load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(f"{'stream':6s} {'compile s':>9s} {'p50 ms':>9s} {'p90 ms':>9s} {'p99 ms':>9s} {'min ms':>9s} "
+          f"{'cpu ms':>9s} {'floor ms':>9s} {'(bytes)':>9s} {'(flops)':>9s}")
     for k in latency:
         lat, fl = latency[k], floors[k]
         print(f"{k:6s} {compile_s[k]:9.2f} {lat['p50_ms']:9.3f} {lat['p90_ms']:9.3f} {lat['p99_ms']:9.3f} "
-              f"{fl['floor_ms']:9.3f} {fl['bytes_floor_ms']:9.3f} {fl['flops_floor_ms']:9.3f}")
+              f"{lat['min_ms']:9.3f} {lat['cpu_ms_per_call']:9.3f} {fl['floor_ms']:9.3f} {fl['bytes_floor_ms']:9.3f} "
+              f"{fl['flops_floor_ms']:9.3f}")
     print(f"json: {path}")
     return result
 

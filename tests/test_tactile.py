@@ -14,6 +14,7 @@ PAD_HALF = (0.02, 0.02)
 # "finger"), and a free box resting on it.
 XML = """
 <mujoco>
+  <compiler angle="radian"/>
   <option timestep="0.002" cone="pyramidal"/>
   <asset><material name="flat"/></asset>
   <default><geom contype="0" conaffinity="0" material="flat"/>

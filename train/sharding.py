@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P, SingleDeviceSharding
 
 AXIS = "data"
 
@@ -17,12 +17,18 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
     return Mesh(np.array(devices[:n]), (AXIS,))
 
 
-def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P())
+def replicated(mesh: Mesh):
+    return _single(mesh) or NamedSharding(mesh, P())
 
 
-def batch_sharded(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P(AXIS))
+def batch_sharded(mesh: Mesh):
+    return _single(mesh) or NamedSharding(mesh, P(AXIS))
+
+
+def _single(mesh: Mesh):
+    """A 1-device mesh places arrays on its device without SPMD annotations: XLA:CPU (jax 0.10) ran
+    the sim_small train step ~7x slower with 1-device NamedSharding inputs than with plain ones."""
+    return SingleDeviceSharding(mesh.devices.flat[0]) if mesh.size == 1 else None
 
 
 def check_batch_size(batch_size: int, mesh: Mesh) -> None:

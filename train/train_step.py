@@ -10,7 +10,6 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from train import sharding
 from train.dataset import to_model_batch
 from train.optimizer import Optimizer
 from train.train_state import TrainState
@@ -35,5 +34,7 @@ def make_train_step(loss_fn: LossFn, optimizer: Optimizer, mesh, trainable=None)
         new_state = TrainState(params=params, opt_state=opt_state, step=state.step + 1, key=key)
         return new_state, metrics
 
-    repl = sharding.replicated(mesh)
-    return jax.jit(step_fn, donate_argnums=0, out_shardings=(repl, repl))
+    # No explicit out_shardings: the replicated inputs propagate to the outputs, and pinning them made
+    # XLA:CPU steps 10-30x slower in jax 0.10 (measured: 0.9 s -> 30 s per sim_small step).
+    del mesh  # the mesh is carried by the shardings of the inputs
+    return jax.jit(step_fn, donate_argnums=0)

@@ -51,6 +51,7 @@ FRICTION = (0.2, 0.5)
 FOAM_SOLREF = (0.04, 1.5)  # foam-vase contact: soft and overdamped (timeconst, dampratio)
 SLOTS = np.array([[-0.02, 0.06], [0.06, 0.24]], np.float32)  # target / distractor vase places
 SWEEP_STEP = np.deg2rad(25.0) * 0.04  # rad per control step
+SWEEP_EXTRA = np.deg2rad(12.0)  # most the command may run past TH1 (the neck is beyond)
 APPROACH_STEP = 0.001  # m per control step
 ADMITTANCE = 0.0003  # m per N of force error per control step
 ADMITTANCE_MAX = 0.0008
@@ -177,7 +178,11 @@ def controller(h):
     rho = jnp.where(approach, rho - APPROACH_STEP, rho)
     rho = jnp.where(sweep, rho + jnp.clip(ADMITTANCE * (press - F_TARGET), -ADMITTANCE_MAX, ADMITTANCE_MAX), rho)
     rho = jnp.where(phase == 8, c["rho"] + 0.002, rho)
-    th = jnp.where(sweep, jnp.minimum(c["th"] + SWEEP_STEP, TH1), c["th"])
+    # The sweep ends when the foam itself (it lags the command as the sponge tilts in the grasp)
+    # has passed the last cell.
+    rel = foam - d.geom_xpos[h.geom("vase_belly")]
+    foam_th = jnp.arctan2(rel[2], rel[0])
+    th = jnp.where(sweep, jnp.minimum(c["th"] + SWEEP_STEP, TH1 + SWEEP_EXTRA), c["th"])
     wipe_tcp = centre + rho * _normal(th) + off
     left_pre = bm.side_pose(bm.xyz(vase - jnp.array([0.10, 0.0]), HOLD_Z), 0.0)
     left_in = bm.side_pose(bm.xyz(vase - jnp.array([0.005, 0.0]), HOLD_Z), 0.0)
@@ -197,7 +202,7 @@ def controller(h):
         scripted.near(s, goals[4], "right", 0.01),
         scripted.near(s, goals[5], "right", 0.004) & (c["t"] >= 3),
         ~approach & (c["t"] >= 1),
-        th >= TH1,
+        (foam_th >= TH1 + 0.02) | (th >= TH1 + SWEEP_EXTRA),
         jnp.zeros((), bool)])
     c = scripted.advance({**c, "th": th, "rho": rho, "off": off, "tare": tare}, goals, done, TIMEOUTS)
     return c["cmd"], c
