@@ -9,6 +9,9 @@ and the action expert's cross-attention maps (paper Fig. 3).
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -33,7 +36,7 @@ __all__ = ["SlowCache", "init", "slow_stream", "fast_stream", "policy_apply", "l
 def init(key, cfg: Config) -> dict:
     """Random params (f32) as a nested dict; only the parts the variant uses are created.
 
-    Weights are drawn on the host (see `layers.normal`); `jax.eval_shape(init, key, cfg)` gives shapes only.
+    Weights are drawn on the host (see `layers.normal`); `jax.eval_shape(lambda k: init(k, cfg), key)` gives shapes only.
     """
     ks, kc, kst, ke, kt, kg = jax.random.split(key, 6)
     params = {
@@ -87,9 +90,16 @@ fast_stream_jit = jax.jit(_fast_impl, static_argnames="cfg")
 policy_apply_jit = jax.jit(_fused_impl, static_argnames="cfg")
 
 
+@functools.lru_cache(maxsize=64)
+def slow_config(cfg: Config) -> Config:
+    """`cfg` with the fields the slow stream ignores set to defaults: every variant shares one compiled slow stream."""
+    return dataclasses.replace(cfg, variant="Ex0", flow_steps=1, unroll_steps=False, keep_state_in_contact=False,
+                               train_switch="label")
+
+
 def slow_stream(params: dict, obs: dict, cfg: Config) -> SlowCache:
     """`{"images": [B, 3, H, W, 3], "instruction": [B, L]}` -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`)."""
-    return slow_stream_jit(params, observations.select_slow(obs), cfg=cfg)
+    return slow_stream_jit(params, observations.select_slow(obs), cfg=slow_config(cfg))
 
 
 def fast_stream(params: dict, cache: SlowCache, obs: dict, key, cfg: Config):

@@ -91,12 +91,12 @@ def measure_matmul_rate(device_kind: str, dtype):
 
 
 def program_flops(jitted, *args, **kwargs):
-    """FLOPs XLA counts for one call (from the compiled program's cost analysis)."""
+    """FLOPs XLA counts for one call, from the HLO cost analysis of the lowered program (no compile)."""
     try:
-        cost = jitted.lower(*args, **kwargs).compile().cost_analysis()
+        cost = jitted.lower(*args, **kwargs).cost_analysis()
         if isinstance(cost, (list, tuple)):
             cost = cost[0]
-        return float(cost.get("flops", 0.0))
+        return float(cost.get("flops", float("nan")))
     except Exception:  # cost analysis is best-effort across backends / versions
         return float("nan")
 
@@ -170,11 +170,12 @@ def run(args):
     fast_in = [observations.select_fast(o, cfg) for o in obs_sets]
 
     # compile (first call = trace + compile + run), then the caches each call of the fast stream reads
+    scfg = policy.slow_config(cfg)  # the slow stream ignores the variant / sampler fields
     compile_s = {}
     t0 = time.perf_counter()
-    caches = [jax.block_until_ready(policy.slow_stream_jit(params, slow_in[0], cfg=cfg))]
+    caches = [jax.block_until_ready(policy.slow_stream_jit(params, slow_in[0], cfg=scfg))]
     compile_s["slow"] = time.perf_counter() - t0
-    caches += [policy.slow_stream_jit(params, s, cfg=cfg) for s in slow_in[1:]]
+    caches += [policy.slow_stream_jit(params, s, cfg=scfg) for s in slow_in[1:]]
     t0 = time.perf_counter()
     jax.block_until_ready(policy.fast_stream_jit(params, caches[0], fast_in[0], keys[0], cfg=cfg))
     compile_s["fast"] = time.perf_counter() - t0
@@ -184,7 +185,7 @@ def run(args):
     print("[serve_bench] compile (first call) s: " + ", ".join(f"{k} {v:.2f}" for k, v in compile_s.items()),
           flush=True)
 
-    slow_fn = lambda o: policy.slow_stream_jit(params, o, cfg=cfg)  # noqa: E731
+    slow_fn = lambda o: policy.slow_stream_jit(params, o, cfg=scfg)  # noqa: E731
     fast_fn = lambda c, o, k: policy.fast_stream_jit(params, c, o, k, cfg=cfg)  # noqa: E731
     fused_fn = lambda s, f, k: policy.policy_apply_jit(params, s, f, k, cfg=cfg)  # noqa: E731
     latency = {
@@ -209,7 +210,7 @@ def run(args):
     bytes_read["fused"] = bytes_read["slow"] + bytes_read["fast"]
     unrolled = dataclasses.replace(cfg, unroll_steps=True)  # straight-line code: XLA counts every step
     flops = {
-        "slow": program_flops(policy.slow_stream_jit, params, slow_in[0], cfg=cfg),
+        "slow": program_flops(policy.slow_stream_jit, params, slow_in[0], cfg=scfg),
         "fast": program_flops(policy.fast_stream_jit, params, caches[0], fast_in[0], keys[0], cfg=unrolled),
     }
     flops["fused"] = flops["slow"] + flops["fast"]

@@ -50,7 +50,7 @@ def test_inactive_gate_gives_vanilla_actions_and_active_gate_gives_tactile_query
     obs = make_obs(1, cfg, batch=6)
     key = jax.random.key(2)
     # put the threshold in the middle of this batch's logits so that some samples are in contact, some not
-    _, tactile_token, logit = fast_tokens(params, policy.observations.select_fast(obs, cfg), cfg)
+    _, _, logit = jax.jit(fast_tokens, static_argnums=2)(params, policy.observations.select_fast(obs, cfg), cfg)
     logit = np.asarray(logit - params["tactile_gate"]["fc2"]["b"])
     params = with_gate_bias(params, -float(np.median(logit)))
     cache = policy.slow_stream(params, obs, cfg)
@@ -68,7 +68,7 @@ def test_inactive_gate_gives_vanilla_actions_and_active_gate_gives_tactile_query
 def test_query_switch_selects_tactile_token_when_active_and_state_token_otherwise(gated):
     cfg, params = gated
     obs = policy.observations.select_fast(make_obs(3, cfg, batch=4), cfg)
-    state_token, tactile_token, logit = fast_tokens(params, obs, cfg)
+    state_token, tactile_token, logit = jax.jit(fast_tokens, static_argnums=2)(params, obs, cfg)
     active = jnp.array([True, False, True, False])
     cond, prob = query_switch(state_token, tactile_token, logit, cfg, active=active)
     np.testing.assert_array_equal(cond[active], tactile_token[active])
@@ -96,7 +96,7 @@ def test_actions_depend_on_touch_only_when_the_gate_is_active(gated, bias, depen
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("variant", ["Ex0", "Ex3", "Ex4", "Ex7"])
+@pytest.mark.parametrize("variant", ["Ex3", "Ex7"])  # force6d and vt_image; Ex0/Ex1 fast paths are checked above
 def test_fast_stream_on_cached_slow_stream_equals_fused_policy(variant):
     cfg = dataclasses.replace(TINY, variant=variant)
     params = policy.init(jax.random.key(7), cfg)
@@ -204,7 +204,7 @@ def test_variants_follow_paper_table_3():
 
 def test_go1_is_go1_sized():
     cfg = config.get("go1")
-    shapes = jax.eval_shape(policy.init, jax.random.key(0), cfg)
+    shapes = jax.eval_shape(lambda key: policy.init(key, cfg), jax.random.key(0))
     counts = policy.param_counts(shapes)
     assert 1.8e9 < counts["slow_stream"] < 2.4e9
     assert 0.25e9 < counts["vision"] < 0.35e9

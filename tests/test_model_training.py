@@ -10,7 +10,10 @@ from atvla_jax import config, policy
 from atvla_jax.tactile_gate import gate_loss
 from test_model import make_obs
 
-TINY = config.get("sim_small", slow_layers=1, expert_layers=2, chunk=8)
+# adaLN-Zero gates are 0 at init, which blocks the gradient to the slow stream: use a random expert
+TINY = config.get("sim_small", slow_layers=1, expert_layers=2, chunk=8, adaln_zero=False)
+# one compiled loss-and-gradient program per config, shared by the tests below
+loss_and_grad = jax.jit(jax.value_and_grad(policy.loss, has_aux=True), static_argnames="cfg")
 
 
 def make_batch(seed, cfg, batch=4):
@@ -25,11 +28,9 @@ def make_batch(seed, cfg, batch=4):
 
 @pytest.mark.parametrize("variant", ["Ex3", "Ex7"])  # force6d (same path as marker2d) and vt_image
 def test_all_gradients_are_finite_and_reach_every_used_part(variant):
-    # adaLN-Zero gates are 0 at init, which blocks the gradient to the slow stream: use a random expert
-    cfg = dataclasses.replace(TINY, variant=variant, adaln_zero=False)
+    cfg = dataclasses.replace(TINY, variant=variant)
     params = policy.init(jax.random.key(0), cfg)
-    (total, metrics), grads = jax.jit(jax.value_and_grad(policy.loss, has_aux=True), static_argnames="cfg")(
-        params, make_batch(1, cfg), jax.random.key(1), cfg=cfg)
+    (total, metrics), grads = loss_and_grad(params, make_batch(1, cfg), jax.random.key(1), cfg=cfg)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
     for part in params:
         assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grads[part])) > 0, part
@@ -53,9 +54,10 @@ def test_masked_actions_do_not_count():
     batch = make_batch(3, cfg)
     changed = dict(batch, actions=batch["actions"].copy())
     changed["actions"][0, cfg.chunk // 2:] += 100.0  # only where action_mask is 0
-    a, _ = policy.loss(params, batch, jax.random.key(4), cfg)
-    b, _ = policy.loss(params, changed, jax.random.key(4), cfg)
+    (a, _), ga = loss_and_grad(params, batch, jax.random.key(4), cfg=cfg)
+    (b, _), gb = loss_and_grad(params, changed, jax.random.key(4), cfg=cfg)
     np.testing.assert_allclose(a, b, rtol=1e-6)
+    np.testing.assert_allclose(ga["expert"]["action_out"]["w"], gb["expert"]["action_out"]["w"], rtol=1e-5, atol=1e-7)
 
 
 def test_a_tiny_batch_is_overfit():
@@ -66,19 +68,20 @@ def test_a_tiny_batch_is_overfit():
     lr, b1, b2, eps = 3e-3, 0.9, 0.999, 1e-8  # a few lines of Adam, only for this test (train/ owns AdamW)
 
     @jax.jit
-    def step(params, m, v, i):
-        (total, _), g = jax.value_and_grad(policy.loss, has_aux=True)(params, batch, key, cfg)
+    def adam(params, g, m, v, i):
         m = jax.tree.map(lambda m, g: b1 * m + (1 - b1) * g, m, g)
         v = jax.tree.map(lambda v, g: b2 * v + (1 - b2) * g * g, v, g)
         c1, c2 = 1 - b1 ** (i + 1), 1 - b2 ** (i + 1)
         params = jax.tree.map(lambda p, m, v: p - lr * (m / c1) / (jnp.sqrt(v / c2) + eps), params, m, v)
-        return params, m, v, total
+        return params, m, v
 
     m = jax.tree.map(jnp.zeros_like, params)
     v = jax.tree.map(jnp.zeros_like, params)
+    batch = jax.device_put(batch)
     losses = []
     for i in range(300):
-        params, m, v, total = step(params, m, v, i)
+        (total, _), g = loss_and_grad(params, batch, key, cfg=cfg)
+        params, m, v = adam(params, g, m, v, i)
         losses.append(total)
     losses = np.asarray(jax.device_get(losses))
     assert np.all(np.isfinite(losses))

@@ -20,17 +20,21 @@ XML = """
   <default><geom contype="0" conaffinity="0" material="flat"/>
     <pair solref="0.008 1" solimp="0.99 0.999 0.001"/></default>
   <worldbody>
-    <geom name="pad" type="box" size="0.02 0.02 0.003" pos="0 0 -0.003" euler="3.14159265 0 0"/>
-    <body name="box" pos="0 0 0.0199"><freejoint/>
-      <geom name="box" type="box" size="0.01 0.01 0.02" mass="{mass}"/>
+    <geom name="pad" type="box" size="{pad} {pad} 0.003" pos="0 0 -0.003" euler="3.14159265 0 0"/>
+    <body name="box" pos="0 0 0.0049"><freejoint/>
+      <geom name="box" type="box" size="0.012 0.012 0.005" mass="{mass}"/>
     </body>
   </worldbody>
   <contact><pair geom1="pad" geom2="box" friction="0.5 0.5 0.005 0.0001 0.0001"/></contact>
 </mujoco>"""
 
 
-def settle(mass, push=0.0, steps=400):
-  mj = mujoco.MjModel.from_xml_string(XML.replace("{mass}", str(mass)))
+def model(mass, pad=0.02):
+  return mujoco.MjModel.from_xml_string(XML.replace("{mass}", str(mass)).replace("{pad}", str(pad)))
+
+
+def settle(mass, push=0.0, steps=1000, pad=0.02):
+  mj = model(mass, pad)
   m = mjx.put_model(mj)
   d = mjx.make_data(m)
   if push:
@@ -57,7 +61,7 @@ def test_one_kg_on_a_pad_reads_its_weight(rest):
 def test_tangential_force_opposes_sliding():
   # Push the box along +x harder than friction holds it: it slides, and friction drags the pad
   # along +x (the force on the box, -x, opposes its sliding).
-  m, d, pad = settle(1.0, push=8.0, steps=200)
+  m, d, pad = settle(1.0, push=8.0, steps=100, pad=0.1)
   assert float(d.qvel[0]) > 0.01  # sliding along +x
   f = np.asarray(tactile.force6d(m, d, pad))[0]
   # pad frame = world rotated 180 deg about x: world +x is pad +x.
@@ -67,7 +71,8 @@ def test_tangential_force_opposes_sliding():
 
 def test_marker2d_and_vt_image_are_zero_without_contact_and_grow_with_load(rest):
   key = jax.random.PRNGKey(0)
-  mj = mujoco.MjModel.from_xml_string(XML.replace("{mass}", "1").replace('pos="0 0 0.0199"', 'pos="0 0 0.3"'))
+  mj = model(1.0)
+  mj.body_pos[1, 2] = 0.3
   m = mjx.put_model(mj)
   d = mjx.forward(m, mjx.make_data(m))
   free = tactile.read(key, m, d, (0,), PAD_HALF)

@@ -1,14 +1,13 @@
-"""Scripted demos for training: runs `python -m envs_mjx.generate` (its CLI is the contract)."""
+"""Scripted demos for training, through `envs_mjx.generate.generate` (the function behind its CLI,
+`python -m envs_mjx.generate --task NAME|all ...`, which takes one task or all; we need subsets)."""
 from __future__ import annotations
 
-import subprocess
-import sys
 
-
-def generate(out: str, *, tasks, episodes: int, seed: int, image_size: int) -> str:
-    """Write demo shards + manifest to `out` (episodes per task); returns `out`."""
-    cmd = [sys.executable, "-m", "envs_mjx.generate", "--out", out, "--tasks", *tasks,
-           "--episodes", str(episodes), "--seed", str(seed), "--image-size", str(image_size)]
-    print("[demos] " + " ".join(cmd[1:]), flush=True)
-    subprocess.run(cmd, check=True)
+def generate(out: str, *, tasks, episodes: int, seed: int, image_size: int, chunk: int = 32,
+             progress: bool = True) -> str:
+    """Write demo shards + manifest for `tasks` (episodes per task) to `out`; returns `out`."""
+    from envs_mjx.generate import generate as envs_generate
+    print(f"[demos] {episodes} scripted episodes per task of {', '.join(tasks)} -> {out}", flush=True)
+    envs_generate(list(tasks), episodes, seed, out, chunk=min(chunk, episodes), image_size=image_size,
+                  progress=progress)
     return out

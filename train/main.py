@@ -21,8 +21,8 @@ ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "op
 STAGES = ("all", "demos", "pretrain", "finetune", "eval")
 
 # Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
-DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 16, "eval_tasks": ["stamp", "pick_place"],
-            "episodes": 16, "eval_batch": 16}
+DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 8, "eval_tasks": ["stamp", "pick_place"],
+            "episodes": 8, "eval_batch": 8}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -60,7 +60,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain)")
     g = p.add_argument_group("evaluation")
     g.add_argument("--models", nargs="+", default=None,
-                   help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants + pretrain)")
+                   help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants; add `pretrain` "
+                        "for the vanilla pretrained model, at one more compile per task)")
     g.add_argument("--eval-tasks", nargs="+", default=DEFAULTS["eval_tasks"], help="tasks evaluated closed loop")
     g.add_argument("--episodes", type=int, default=DEFAULTS["episodes"], help="closed-loop episodes per task and touch mode")
     g.add_argument("--eval-batch", type=int, default=DEFAULTS["eval_batch"], help="episodes per jitted rollout (vmap width)")
@@ -95,7 +96,8 @@ def stage_demos(args) -> str:
         print(f"[demos] reusing {out}")
         return out
     from train.demos import generate
-    return generate(out, tasks=args.tasks, episodes=args.demo_episodes, seed=args.seed, image_size=_image_size(args))
+    return generate(out, tasks=args.tasks, episodes=args.demo_episodes, seed=args.seed, image_size=_image_size(args),
+                    progress=not args.no_progress)
 
 
 def model_config(args, variant: str, tactile_format=None):
@@ -163,8 +165,7 @@ def stage_eval(args, models: list[str] | None = None) -> list[dict]:
     from train.evaluate import EvalConfig
     from train import policy
     if models is None:
-        models = args.models or ([f"finetune_{policy.make_config(args.config, v, args.format).variant}" for v in args.variant]
-                                 + ["pretrain"])
+        models = args.models or [f"finetune_{policy.make_config(args.config, v, args.format).variant}" for v in args.variant]
     paths = [os.path.join(args.run, m) if os.path.exists(os.path.join(args.run, m)) else m for m in models]
     ecfg = EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
                       exec_steps=args.exec_steps, seed=1000 + args.seed)

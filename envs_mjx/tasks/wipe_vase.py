@@ -166,9 +166,10 @@ def controller(h):
     vase = params["vase_xy"]
     centre = bm.xyz(vase, BELLY_Z)
     sponge = _sponge_rest(params)
-    # Grasp offset TCP - foam centre, measured while the sponge is carried (proprioception).
+    # Offset TCP - foam centre of the held sponge, measured live: the sponge tilts in the grasp
+    # under the press, and the foam, not the TCP, has to follow the circle.
     foam = d.geom_xpos[h.geom("sponge_foam")]
-    off = jnp.where(phase <= 3, s[7:10] - foam, c["off"])
+    off = s[7:10] - foam
     pads = bm.pads_world_force(d, h.pad_geoms, force6d)
     tare = jnp.where(phase == 5, pads, c["tare"])
     press = jnp.dot(pads - tare, _normal(c["th"]))
