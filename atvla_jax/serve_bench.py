@@ -92,13 +92,17 @@ def measure_matmul_rate(device_kind: str, dtype):
 
 def program_flops(jitted, *args, **kwargs):
     """FLOPs XLA counts for one call, from the HLO cost analysis of the lowered program (no compile)."""
-    try:
-        cost = jitted.lower(*args, **kwargs).cost_analysis()
-        if isinstance(cost, (list, tuple)):
-            cost = cost[0]
-        return float(cost.get("flops", float("nan")))
-    except Exception:  # cost analysis is best-effort across backends / versions
-        return float("nan")
+    lowered = jitted.lower(*args, **kwargs)
+    for analyse in (lambda: lowered.cost_analysis(), lambda: lowered.compile().cost_analysis()):
+        try:  # cost analysis is best-effort across backends / JAX versions
+            cost = analyse()
+            if isinstance(cost, (list, tuple)):
+                cost = cost[0]
+            if cost and "flops" in cost:
+                return float(cost["flops"])
+        except Exception:
+            pass
+    return float("nan")
 
 
 def tree_bytes(tree):
@@ -217,7 +221,7 @@ def run(args):
     floors = {k: {"bytes": bytes_read[k], "flops": flops[k], "bytes_floor_ms": bytes_read[k] / bandwidth * 1e3,
                   "flops_floor_ms": flops[k] / matmul_rate * 1e3} for k in latency}
     for f in floors.values():
-        f["floor_ms"] = max(f["bytes_floor_ms"], f["flops_floor_ms"])
+        f["floor_ms"] = max(v for v in (f["bytes_floor_ms"], f["flops_floor_ms"]) if v == v)  # skip NaN
 
     result = {
         "config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from atvla_jax import config, policy
+from atvla_jax.flow_matching import flow_matching_loss
 from atvla_jax.tactile_gate import gate_loss
 from test_model import make_obs
 
@@ -48,16 +49,15 @@ def test_gate_loss_is_binary_cross_entropy():
     np.testing.assert_allclose(gate_loss(logit, label), expected, rtol=1e-5)
 
 
-def test_masked_actions_do_not_count():
-    cfg = dataclasses.replace(TINY, variant="Ex3")
-    params = policy.init(jax.random.key(2), cfg)
-    batch = make_batch(3, cfg)
-    changed = dict(batch, actions=batch["actions"].copy())
-    changed["actions"][0, cfg.chunk // 2:] += 100.0  # only where action_mask is 0
-    (a, _), ga = loss_and_grad(params, batch, jax.random.key(4), cfg=cfg)
-    (b, _), gb = loss_and_grad(params, changed, jax.random.key(4), cfg=cfg)
-    np.testing.assert_allclose(a, b, rtol=1e-6)
-    np.testing.assert_allclose(ga["expert"]["action_out"]["w"], gb["expert"]["action_out"]["w"], rtol=1e-5, atol=1e-7)
+def test_masked_chunk_steps_do_not_count_in_the_action_loss():
+    # (padded steps still enter the expert as noisy input tokens, so train pads them with real-looking actions)
+    rng = np.random.default_rng(0)
+    v, u = (jnp.asarray(rng.standard_normal((3, 8, 14)), jnp.float32) for _ in range(2))
+    mask = jnp.asarray(np.arange(8)[None, :] < np.array([[8], [3], [5]]), jnp.float32)
+    loss = flow_matching_loss(v, u, mask)
+    np.testing.assert_allclose(loss, jnp.square(v - u).mean(-1)[mask > 0].mean(), rtol=1e-6)
+    v_far = v + 100.0 * (1.0 - mask)[..., None]
+    np.testing.assert_allclose(flow_matching_loss(v_far, u, mask), loss, rtol=1e-6)
 
 
 def test_a_tiny_batch_is_overfit():

@@ -21,20 +21,28 @@ XML = """
     <pair solref="0.008 1" solimp="0.99 0.999 0.001"/></default>
   <worldbody>
     <geom name="pad" type="box" size="{pad} {pad} 0.003" pos="0 0 -0.003" euler="3.14159265 0 0"/>
-    <body name="box" pos="0 0 0.0049"><freejoint/>
-      <geom name="box" type="box" size="0.012 0.012 0.005" mass="{mass}"/>
-    </body>
+    <body name="box" pos="0 0 {z}"><freejoint/>{load}</body>
   </worldbody>
-  <contact><pair geom1="pad" geom2="box" friction="0.5 0.5 0.005 0.0001 0.0001"/></contact>
+  <contact>{pairs}</contact>
 </mujoco>"""
+BOX = ('<geom name="box" type="box" size="0.012 0.012 0.005" mass="{mass}"/>',
+       '<pair geom1="pad" geom2="box" friction="0.5 0.5 0.005 0.0001 0.0001"/>', 0.0049)
+# A sled: a box standing on four small spheres (smooth sphere-box contacts while sliding).
+SLED = ('<geom type="box" size="0.012 0.012 0.001" pos="0 0 0.003" mass="{mass}"/>' + "".join(
+    f'<geom name="foot{i}" type="sphere" size="0.002" pos="{x} {y} 0" mass="0.001"/>'
+    for i, (x, y) in enumerate(((0.01, 0.01), (0.01, -0.01), (-0.01, 0.01), (-0.01, -0.01)))),
+    "".join(f'<pair geom1="pad" geom2="foot{i}" friction="0.5 0.5 0.005 0.0001 0.0001"/>' for i in range(4)),
+    0.0019)
 
 
-def model(mass, pad=0.02):
-  return mujoco.MjModel.from_xml_string(XML.replace("{mass}", str(mass)).replace("{pad}", str(pad)))
+def model(mass, pad=0.02, load=BOX):
+  geoms, pairs, z = load
+  xml = XML.replace("{load}", geoms).replace("{pairs}", pairs).replace("{z}", str(z))
+  return mujoco.MjModel.from_xml_string(xml.replace("{mass}", str(mass)).replace("{pad}", str(pad)))
 
 
-def settle(mass, push=0.0, steps=1000, pad=0.02):
-  mj = model(mass, pad)
+def settle(mass, push=0.0, steps=1000, pad=0.02, load=BOX):
+  mj = model(mass, pad, load)
   m = mjx.put_model(mj)
   d = mjx.make_data(m)
   if push:
@@ -61,18 +69,18 @@ def test_one_kg_on_a_pad_reads_its_weight(rest):
 def test_tangential_force_opposes_sliding():
   # Push the box along +x harder than friction holds it: it slides, and friction drags the pad
   # along +x (the force on the box, -x, opposes its sliding).
-  m, d, pad = settle(1.0, push=8.0, steps=100, pad=0.1)
+  m, d, pad = settle(1.0, push=6.5, steps=60, pad=0.1, load=SLED)
   assert float(d.qvel[0]) > 0.01  # sliding along +x
   f = np.asarray(tactile.force6d(m, d, pad))[0]
   # pad frame = world rotated 180 deg about x: world +x is pad +x.
-  assert f[3] > 0.4 * 0.5 * 9.81
-  assert abs(f[4]) < 0.2 * f[3]
+  assert f[3] > 0.8 * 0.5 * f[2] > 0  # sliding friction ~ mu * normal, along +x
+  assert abs(f[4]) < 0.1 * f[3]
 
 
 def test_marker2d_and_vt_image_are_zero_without_contact_and_grow_with_load(rest):
   key = jax.random.PRNGKey(0)
   mj = model(1.0)
-  mj.body_pos[1, 2] = 0.3
+  mj.qpos0[2] = 0.3
   m = mjx.put_model(mj)
   d = mjx.forward(m, mjx.make_data(m))
   free = tactile.read(key, m, d, (0,), PAD_HALF)

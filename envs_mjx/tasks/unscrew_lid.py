@@ -12,7 +12,7 @@ before they slip.
 
 Sub-stages: left grasp (both left pads pressing the jar, > 1 N) -> right grasp (both right pads
 pressing the lid, > 1 N) -> rotate (lid turned >= 1.2 rad relative to the jar, and no pad ever
-pressed the lid above F_CRUSH).
+pressed the lid above F_CRUSH for CRUSH_STEPS consecutive control steps).
 
 Scripted controller: reach and grasp from privileged poses; then turn the gripper 1.7 rad in
 small increments. With touch it pauses and tightens whenever the ratio exceeds SLIP_RATIO
@@ -36,6 +36,7 @@ LID_FRICTION = (0.06, 0.32)  # N m friction loss, hidden
 LID_FRICTION_NOMINAL = LID_FRICTION[0]
 PAD_MU = (0.9, 1.1)  # pad-lid friction coefficient, hidden
 F_CRUSH = 20.0  # N on one pad
+CRUSH_STEPS = 3  # control steps above F_CRUSH that crack the lid
 TURN_OK = 1.2  # rad of lid rotation for "rotate"
 TURN_END = 1.7  # rad the gripper turns
 TURN_STEP = 0.032  # rad per control step (0.8 rad/s)
@@ -95,7 +96,7 @@ def init_qpos(h, params, qpos):
 
 
 def init_task_state(h):
-  return {"peak": jnp.zeros(())}
+  return {"over": jnp.zeros((), jnp.int32), "crushed": jnp.zeros((), bool)}
 
 
 def lid_angle(h, d):
@@ -105,9 +106,12 @@ def lid_angle(h, d):
 
 def stages(h, m, d, params, ts):
   f6 = tactile.force6d(m, d, h.pad_geoms)  # left pads touch only the jar, right pads only the lid
-  peak = jnp.maximum(ts["peak"], jnp.max(jnp.linalg.norm(f6[2:, :3], axis=-1)))
-  rotate = (lid_angle(h, d) >= TURN_OK) & (peak <= F_CRUSH)
-  return jnp.stack([bm.both_loaded(f6, "left"), bm.both_loaded(f6, "right"), rotate]), {"peak": peak}
+  # A crush is a sustained squeeze (CRUSH_STEPS control steps), not a one-sample contact spike.
+  over = jnp.where(jnp.max(jnp.linalg.norm(f6[2:, :3], axis=-1)) > F_CRUSH, ts["over"] + 1, 0)
+  crushed = ts["crushed"] | (over >= CRUSH_STEPS)
+  rotate = (lid_angle(h, d) >= TURN_OK) & ~crushed
+  return (jnp.stack([bm.both_loaded(f6, "left"), bm.both_loaded(f6, "right"), rotate]),
+          {"over": over, "crushed": crushed})
 
 
 # ---- scripted controller ------------------------------------------------------------------
