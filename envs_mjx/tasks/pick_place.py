@@ -30,7 +30,8 @@ def build(s):
   }
   for name, g in geoms.items():
     s.add_body(f'<body name="{name}" pos="0 0 0.1"><freejoint name="{name}_free"/>{g}</body>')
-    s.add_pair(f"obj_{name}", "table", friction=(0.8,))
+    # condim 6: rolling friction, so a released ball stops instead of rolling off the plate.
+    s.add_pair(f"obj_{name}", "table", friction=(0.8, 0.8, 0.005, 0.002, 0.002), condim=6)
     s.add_pad_pairs(f"obj_{name}", arms=("right",), friction=(1.0,))
   for i in range(2):
     s.add_body(f'<body name="plate{i}" pos="0 0 0"><geom name="plate{i}" type="box"'
@@ -130,7 +131,7 @@ def controller(h):
     at_obj = jnp.concatenate([obj[:2], jnp.array([rest])])
     lifted = at_obj.at[2].set(0.14)
     above_plate = jnp.concatenate([plate, jnp.array([0.14])])
-    at_plate = jnp.concatenate([plate, jnp.array([rest + 0.01])])
+    at_plate = jnp.concatenate([plate, jnp.array([rest + 0.004])])
     goals = jnp.stack([g(above_obj, 0.0), g(at_obj, 0.0), g(at_obj, 1.0), g(lifted, 1.0),
                        g(above_plate, 1.0), g(at_plate, 1.0), g(at_plate, 0.0), g(above_plate, 0.0)])
     s = state.obs["state"]
