@@ -127,9 +127,9 @@ def restore(path: str, template, prefix: str = "") -> tuple[Any, dict]:
     return jax.tree.unflatten(jax.tree.structure(template), leaves), meta
 
 
-def check_extra(meta: dict, key: str, expected, path: str = "") -> None:
-    """Raise CheckpointError unless meta["extra"][key] == expected (e.g. the model config)."""
-    got = meta.get("extra", {}).get(key)
+def check_extra(meta: dict, key: str, expected, path: str = "", got=None) -> None:
+    """Raise CheckpointError unless meta["extra"][key] (or `got`) == expected (e.g. the model config)."""
+    got = meta.get("extra", {}).get(key) if got is None else got
     if got != expected:
         diff = expected
         if isinstance(got, dict) and isinstance(expected, dict):

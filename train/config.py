@@ -34,8 +34,8 @@ class TrainConfig:
 # sim is the one-GPU setting.
 PRESETS = {
     "sim_small": {
-        "pretrain": TrainConfig(steps=150, batch_size=16, lr=1e-3, warmup_steps=15),
-        "finetune": TrainConfig(steps=100, batch_size=16, lr=5e-4, warmup_steps=10, freeze_slow=True),
+        "pretrain": TrainConfig(steps=150, batch_size=16, lr=1e-3, warmup_steps=15, ckpt_every=50),
+        "finetune": TrainConfig(steps=100, batch_size=16, lr=5e-4, warmup_steps=10, ckpt_every=50, freeze_slow=True),
     },
     "sim": {
         "pretrain": TrainConfig(steps=3000, batch_size=128, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000),

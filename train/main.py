@@ -1,6 +1,6 @@
 """`python -m train.main`: demos -> pretrain -> fine-tune -> closed-loop eval, or one stage of it.
 
-    python -m train.main                       # the whole story at sim_small scale (CPU, <= 20 min)
+    python -m train.main                       # the whole story at sim_small scale (CPU; target <= 20 min)
     python -m train.main demos    --run R      # scripted demos of the tasks (envs_mjx.generate)
     python -m train.main pretrain --run R      # vanilla VLA (Ex0, no touch) on all demo tasks
     python -m train.main finetune --run R --variant Ex3 --format force6d

@@ -35,6 +35,11 @@ class LoadedPolicy:
     meta: dict
 
 
+def _math_fields(train_config: dict) -> dict:
+    """The train config without what cannot change the result (logging and checkpoint cadence)."""
+    return {k: v for k, v in train_config.items() if k not in ("log_every", "ckpt_every")}
+
+
 def load_policy(path: str) -> LoadedPolicy:
     """Params, model config and normalization stats of a checkpoint folder (or of a stage's latest)."""
     if os.path.isdir(os.path.join(path, "ckpt")):
@@ -79,7 +84,8 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     if last is not None:
         meta = checkpoint.read_meta(last)
         checkpoint.check_extra(meta, "model_config", extra["model_config"], last)
-        checkpoint.check_extra(meta, "train_config", extra["train_config"], last)
+        checkpoint.check_extra(meta, "train_config", _math_fields(extra["train_config"]), last,
+                               got=_math_fields(meta["extra"].get("train_config", {})))
         state, _ = checkpoint.restore(last, state)
         stats = NormStats.from_json(meta["extra"]["norm_stats"])
     with open(os.path.join(out, "config.json"), "w") as f:
