@@ -20,7 +20,7 @@ from train.synthetic import write_synthetic_shards
 from train.train_state import TrainState
 from train.train_step import make_train_step
 sys.path.insert(0, "tests")
-from train_tiny import TINY
+from test_train_tiny import TINY
 
 assert len(jax.devices()) == 4, jax.devices()
 out, tmp = sys.argv[1], sys.argv[2]

@@ -1,9 +1,11 @@
 """unscrew_lid: the left gripper holds the named jar, the right grips its lid and turns it open.
 
 Scene: two jars of distinct colours (the named one is the target, the other a visual distractor),
-each a box body with a round lid (a vertical capsule: a round lid gives no corner to push on, so
-only friction turns it). The target jar stands on a free-spinning hinge, so it turns with the lid
-unless the left gripper holds it; its lid turns on a hinge with friction loss.
+each a box body with a round lid (a sphere: a round lid gives no corner to push on, so only
+friction turns it; against a box pad a sphere makes one smooth contact, where a vertical capsule
+parallel to the pad face makes two that switch between face and edge cases and can drop out).
+The target jar stands on a free-spinning hinge, so it turns with the lid unless the left gripper
+holds it; its lid turns on a hinge with friction loss.
 Hidden per env: the lid's friction-loss torque (0.06-0.32 N m) and the pad-lid friction
 coefficient (0.9-1.1). The grip that turns a stiff lid without slipping is up to ~5x the grip a
 loose lid needs, and squeezing above F_CRUSH (20 N on a pad) cracks the lid, so the grip has to
@@ -14,7 +16,7 @@ Sub-stages: left grasp (both left pads pressing the jar, > 1 N) -> right grasp (
 pressing the lid, > 1 N) -> rotate (lid turned >= 1.2 rad relative to the jar, and no pad ever
 pressed the lid above F_CRUSH for CRUSH_STEPS consecutive control steps).
 
-Scripted controller: reach and grasp from privileged poses; then turn the gripper 1.7 rad in
+Scripted controller: reach and grasp from privileged poses; then turn the gripper 2.0 rad in
 small increments. With touch it pauses and tightens whenever the ratio exceeds SLIP_RATIO
 (never beyond 0.75 F_CRUSH). The blind twin assumes the nominal lid (the loosest one, which its
 light starting grip turns), so it never tightens and stiff lids slip in its grip.
@@ -30,19 +32,24 @@ from envs_mjx.task import Controller, TaskSpec, uniform
 from envs_mjx.tasks import _bimanual as bm
 
 JAR_HALF = (0.035, 0.035, 0.05)
-LID_R, LID_HL = 0.022, 0.008  # capsule radius and half length
-LID_Z = 2 * JAR_HALF[2] + LID_HL + LID_R  # lid centre height
+LID_R = 0.022  # lid (sphere) radius
+LID_Z = 2 * JAR_HALF[2] + LID_R  # lid centre height
 LID_FRICTION = (0.06, 0.32)  # N m friction loss, hidden
 LID_FRICTION_NOMINAL = LID_FRICTION[0]
 PAD_MU = (0.9, 1.1)  # pad-lid friction coefficient, hidden
 F_CRUSH = 20.0  # N on one pad
 CRUSH_STEPS = 3  # control steps above F_CRUSH that crack the lid
 TURN_OK = 1.2  # rad of lid rotation for "rotate"
-TURN_END = 1.7  # rad the gripper turns
+TURN_END = 2.0  # rad the gripper turns (the lid lags it by up to ~0.5 rad of creep and slip)
 TURN_STEP = 0.032  # rad per control step (0.8 rad/s)
 GRIP0 = 0.58  # starting grip on the lid (~3 N per pad)
 GRIP_STEP = 0.03
 SLIP_RATIO = 0.5
+# Pad-lid impedance, a little softer than STIFF_SOLIMP (0.99 / 0.999, also the scene's pair default).
+# Measured on 16 envs: with 0.999 the light hinged lid squeezed between two servoed pads shows
+# 50-200 N single-step spikes during the turn (crush false positives); 0.95 / 0.99 has none but lets
+# the friction creep (lid ~0.6 rad behind the gripper); 0.98 / 0.995 keeps peaks near the grip force.
+LID_SOLIMP = (0.98, 0.995, 0.001)
 SLOTS = np.array([[-0.02, 0.03], [0.08, 0.2]], np.float32)  # target / distractor jar places
 
 
@@ -56,9 +63,9 @@ def build(s):
       <body name="{name}" pos="0 0 {hz}">
         {joint}
         <geom name="{name}" type="box" size="{hx} {hy} {hz}" mass="0.3"/>
-        <body name="{name}_lid" pos="0 0 {hz + LID_HL + LID_R}">
+        <body name="{name}_lid" pos="0 0 {hz + LID_R}">
           {lid_joint}
-          <geom name="{name}_lid" type="capsule" size="{LID_R} {LID_HL}" rgba="0.85 0.85 0.8 1" mass="0.05"/>
+          <geom name="{name}_lid" type="sphere" size="{LID_R}" rgba="0.85 0.85 0.8 1" mass="0.05"/>
         </body>
       </body>""")
   bm.add_stiff_pad_pairs(s, "jar", "left", 1.0)
@@ -88,7 +95,8 @@ def apply(h, m, params):
   pairs = jnp.asarray(_lid_pairs(h))
   fr = m.pair_friction.at[pairs, :2].set(params["pad_mu"])
   m = m.replace(body_pos=pos, dof_frictionloss=fl, pair_friction=fr)
-  return bm.stiffen(h, m, _lid_pairs(h) + [h.pair(f"left_pad_{s}", "jar") for s in "ab"])
+  m = bm.stiffen(h, m, [h.pair(f"left_pad_{s}", "jar") for s in "ab"])
+  return bm.stiffen(h, m, _lid_pairs(h), LID_SOLIMP)
 
 
 def init_qpos(h, params, qpos):
