@@ -1,4 +1,4 @@
-"""The TaskSpec contract every task module implements (see envs_mjx/CONTRACT.md).
+"""The TaskSpec contract every task module implements (see docs/tasks.md).
 
 A task is a frozen table of pure functions; the env (`envs_mjx.env.Env`) owns the robot, the
 physics loop, touch, cameras, language and the sub-stage bookkeeping. All task functions take the

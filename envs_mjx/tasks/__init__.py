@@ -7,21 +7,13 @@ from envs_mjx.task import TaskSpec
 
 # Registry order = task_id in generated data.
 TASK_NAMES = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
-# Modules built by another helper; tolerated missing until they land (remove this set then).
-_OPTIONAL = {"wipe_vase", "unscrew_lid", "unzip_bag"}
-
-_REGISTRY: dict[str, TaskSpec] = {}
-for _name in TASK_NAMES:
-  try:
-    _REGISTRY[_name] = importlib.import_module(f"envs_mjx.tasks.{_name}").SPEC
-  except ModuleNotFoundError as e:
-    if _name not in _OPTIONAL or e.name != f"envs_mjx.tasks.{_name}":
-      raise
+_REGISTRY: dict[str, TaskSpec] = {
+    _name: importlib.import_module(f"envs_mjx.tasks.{_name}").SPEC for _name in TASK_NAMES}
 
 
 def names() -> tuple[str, ...]:
   """Registered task names, in task_id order."""
-  return tuple(n for n in TASK_NAMES if n in _REGISTRY)
+  return TASK_NAMES
 
 
 def get(name: str) -> TaskSpec:
