@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import language, scene as scene_lib, scripted
+from envs_mjx.task import uniform
 
 STIFF_SOLREF = (0.004, 1.0)  # pad-object pairs: hard contact, so friction holds like Coulomb
 STIFF_SOLIMP = (0.99, 0.999, 0.001)
@@ -52,6 +53,19 @@ def colours_and_instruction(h, key, task: str, target_geoms, distractor_geoms):
 
 def sentences(task: str):
   return language.sentences(task, colour=language.COLOUR_NAMES)
+
+
+def shuffled_slots(key_swap, key_jitter, slots, jitter: float):
+  """The two object slots `[2, 2]` in random order, each jittered by up to `jitter` metres."""
+  slots = jnp.asarray(slots)
+  swapped = jnp.where(jax.random.bernoulli(key_swap), slots[::-1], slots)
+  return swapped + uniform(key_jitter, -jitter, jitter, (2, 2))
+
+
+def right_pad_shear(h, d, world_force):
+  """A world force `[3]` shared by the two right pads, in each right pad's frame -> `[2, 3]`."""
+  rot = d.geom_xmat[jnp.asarray(h.pad_geoms[2:])]  # [2, 3, 3]
+  return jnp.einsum("pji,j->pi", rot, world_force / 2)
 
 
 def pads_world_force(d, pad_geoms, force6d, pads=(2, 3)):

@@ -77,9 +77,7 @@ SENTENCES = bm.sentences("unscrew_lid")
 
 def sample(h, key):
   k_swap, k_jit, k_col, k_fl, k_mu = jax.random.split(key, 5)
-  swap = jax.random.bernoulli(k_swap)
-  slots = jnp.where(swap, jnp.asarray(SLOTS[::-1]), jnp.asarray(SLOTS))
-  xy = slots + uniform(k_jit, -0.03, 0.03, (2, 2))
+  xy = bm.shuffled_slots(k_swap, k_jit, SLOTS, 0.03)
   rgb, instr, _ = bm.colours_and_instruction(h, k_col, "unscrew_lid", [h.geom("jar")], [h.geom("jar_other")])
   return {"jar_xy": xy[0], "other_xy": xy[1], "geom_rgb": rgb, "instruction": instr,
           "lid_friction": uniform(k_fl, *LID_FRICTION), "pad_mu": uniform(k_mu, *PAD_MU)}

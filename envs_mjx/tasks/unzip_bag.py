@@ -79,9 +79,7 @@ SENTENCES = bm.sentences("unzip_bag")
 
 def sample(h, key):
   k_swap, k_jit, k_col, k_head, k_curv, k_sign, k_drag = jax.random.split(key, 7)
-  swap = jax.random.bernoulli(k_swap)
-  slots = jnp.where(swap, jnp.asarray(SLOTS[::-1]), jnp.asarray(SLOTS))
-  xy = slots + uniform(k_jit, -0.02, 0.02, (2, 2))
+  xy = bm.shuffled_slots(k_swap, k_jit, SLOTS, 0.02)
   rgb, instr, _ = bm.colours_and_instruction(h, k_col, "unzip_bag", [h.geom("bag"), h.geom("bag_fin")],
                                              [h.geom("bag_other"), h.geom("bag_other_fin")])
   sign = jnp.where(jax.random.bernoulli(k_sign), 1.0, -1.0)
@@ -200,8 +198,7 @@ def controller(h):
     f = bm.nominal_hold(c, "left", 2, N_PHASES) + bm.nominal_hold(c, "right", 2, N_PHASES)
     drag = jnp.where(c["phase"] == 3, DRAG_NOMINAL, 0.0)
     tv = jnp.stack([jnp.cos(c["psi"]), jnp.sin(c["psi"]), 0.0])
-    rot = d.geom_xmat[jnp.asarray(h.pad_geoms[2:])]
-    shear = jnp.einsum("pji,j->pi", rot, -drag * tv / 2)  # the drag pulls the pads back
+    shear = bm.right_pad_shear(h, d, -drag * tv)  # the drag pulls the pads back
     return f.at[2:, 3:].set(shear)
 
   return Controller(init=init, act=act, nominal_touch=nominal_touch)

@@ -85,9 +85,7 @@ SENTENCES = bm.sentences("wipe_vase")
 
 def sample(h, key):
   k_swap, k_jit, k_col, k_r, k_mu = jax.random.split(key, 5)
-  swap = jax.random.bernoulli(k_swap)
-  slots = jnp.where(swap, jnp.asarray(SLOTS[::-1]), jnp.asarray(SLOTS))
-  xy = slots + uniform(k_jit, -0.03, 0.03, (2, 2))
+  xy = bm.shuffled_slots(k_swap, k_jit, SLOTS, 0.03)
   rgb, instr, _ = bm.colours_and_instruction(
       h, k_col, "wipe_vase", [h.geom("vase_belly"), h.geom("vase_neck")],
       [h.geom("vase_other_belly"), h.geom("vase_other_neck")])
@@ -217,8 +215,7 @@ def controller(h):
     depth = jnp.maximum(0.0, R0 + FOAM_R - c["rho"])
     press = jnp.where((c["phase"] >= 6) & (c["phase"] <= 7), K_NOMINAL * depth, 0.0)
     world = jnp.where(carrying, weight + press * _normal(c["th"]), jnp.zeros(3))
-    rot = d.geom_xmat[jnp.asarray(h.pad_geoms[2:])]  # [2, 3, 3]
-    shear = jnp.einsum("pji,j->pi", rot, world / 2)  # world force into each right pad's frame
+    shear = bm.right_pad_shear(h, d, world)
     return f.at[2:, 3:].set(shear)
 
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
