@@ -81,13 +81,14 @@ def main(argv=None) -> int:
   for t in tasks:
     r = bench_task(t, a.envs, a.iters, a.image_size)
     out["results"].append(r)
-    print(f"{t}: first jit {r['first_jit_s']:.1f} s")
+    print(f"{t}: first jit {r['first_jit_s']:.1f} s", flush=True)
     for n, v in r["by_envs"].items():
       print(f"  {n:>5s} envs: {v['physics_steps_per_s']:10.0f} physics steps/s  "
-            f"{v['control_steps_per_s']:9.0f} control steps/s  {v['camera_frames_per_s']:9.0f} camera frames/s")
-  if a.json:
-    with open(a.json, "w") as f:
-      json.dump(out, f, indent=1)
+            f"{v['control_steps_per_s']:9.0f} control steps/s  {v['camera_frames_per_s']:9.0f} camera frames/s",
+            flush=True)
+    if a.json:  # after every task, so a run cut short keeps what it measured
+      with open(a.json, "w") as f:
+        json.dump(out, f, indent=1)
   return 0
 
 
