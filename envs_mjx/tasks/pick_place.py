@@ -156,4 +156,4 @@ def controller(h):
 SPEC = TaskSpec(
     name="pick_place", stage_names=("grasp", "place"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, stages=stages, controller=controller,
-    contact_stage=None, acting_pads=(False, False, True, True), horizon=160)
+    contact_stage=None, acting_pads=(False, False, True, True), horizon=120)
