@@ -7,6 +7,10 @@
 import contextlib as _contextlib
 import sys as _sys
 
+from envs_mjx import xla_cpu as _xla_cpu
+
+_xla_cpu.apply()  # before anything creates JAX's CPU backend
+
 with _contextlib.redirect_stdout(_sys.stderr):  # mujoco.mjx prints failed optional imports
   import mujoco.mjx  # noqa: F401
 

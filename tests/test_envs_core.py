@@ -117,3 +117,10 @@ def test_instruction_names_the_target(env, first):
   target_colour_rgb = np.asarray(s.params["geom_rgb"])[env.h.geom(f"obj_{['cube', 'ball', 'bar'][int(s.params['target'])]}")]
   named = [c for c in colour if f" {c} " in f" {text} " and np.allclose(language.COLOURS[c], target_colour_rgb)]
   assert named
+
+
+def test_xla_cpu_deadlock_workaround_is_in_effect():
+  """envs_mjx adds the XLA:CPU scheduler flag that keeps 64+-env batched steps from deadlocking."""
+  import os
+  from envs_mjx import xla_cpu
+  assert xla_cpu.FLAG in os.environ.get("XLA_FLAGS", "").split()
