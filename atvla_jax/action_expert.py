@@ -38,12 +38,21 @@ def time_conditioning(params: dict, t: jax.Array, cfg: Config) -> tuple[jax.Arra
     return dense(params["time_modulation"], emb), dense(params["final_modulation"], emb)
 
 
-def layer_caches(cache: SlowCache) -> list[tuple[jax.Array, jax.Array]]:
-    """Split the cache into per-layer head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`).
+def expert_attention(cfg: Config, return_weights: bool = False) -> str:
+    """The attention implementation the expert runs: the config's, but "einsum" when weights are read."""
+    return "einsum" if return_weights else cfg.attention_impl
+
+
+def layer_caches(cache: SlowCache, impl: str = "einsum") -> list[tuple[jax.Array, jax.Array]]:
+    """Split the cache into per-layer (keys, values) laid out for `impl`: "einsum" head-major
+    (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the fused kernels token-major `[B, T, Hkv, Dh]`.
 
     Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache.
     """
-    return [head_major(cache.keys[i], cache.values[i]) for i in range(cache.keys.shape[0])]
+    n = cache.keys.shape[0]
+    if impl != "einsum":
+        return [(cache.keys[i], cache.values[i]) for i in range(n)]
+    return [head_major(cache.keys[i], cache.values[i]) for i in range(n)]
 
 
 def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.Array, final_mod: jax.Array,
@@ -51,17 +60,19 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
     """Predict the flow velocity.
 
     cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
-    `[B or 1, 2, D]`, layers_kv per layer (keys_t, values) from `layer_caches`, mask `[B, T]`.
+    `[B or 1, 2, D]`, layers_kv per layer from `layer_caches(cache, expert_attention(cfg, return_weights))`,
+    mask `[B, T]`.
     Returns v `[B, H, A]` f32 (and cross-attention weights `[L, B, Hq, 1+H, T]` if `return_weights`).
     """
     dtype = jnp.dtype(cfg.dtype)
     x = jnp.concatenate([cond.astype(dtype)[:, None, :], dense(params["action_in"], x_t.astype(dtype))], axis=1)
     x = x + params["position"].astype(dtype)  # [B, 1+H, D]
     block_mod = block_mod.astype(dtype)
+    impl = expert_attention(cfg, return_weights)
     weights = []
     for block, (keys, values) in zip(params["blocks"], layers_kv):
         with jax.named_scope("dit_block"):
-            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, return_weights=True)
+            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, return_weights=True, impl=impl)
         weights.append(w)
     shift, scale = final_mod[:, 0].astype(dtype), final_mod[:, 1].astype(dtype)
     x = layer_norm({}, x[:, 1:]) * (1 + scale[:, None]) + shift[:, None]

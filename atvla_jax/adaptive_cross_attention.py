@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.attention import attend, init_attention, project_out, project_q
+from atvla_jax.attention import attend, attend_fused, init_attention, project_out, project_q
 from atvla_jax.config import Config
 
 
@@ -29,11 +29,17 @@ def init_cross_attention(key, cfg: Config) -> dict:
                           with_kv=False)
 
 
-def cross_attention(params: dict, x: jax.Array, keys_t: jax.Array, values: jax.Array, mask: jax.Array):
-    """Expert tokens `x [B, S, D]` attend to one layer's cache, head-major (`attention.head_major`):
-    keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`, mask `[B, T]`.
+def cross_attention(params: dict, x: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array,
+                    impl: str = "einsum"):
+    """Expert tokens `x [B, S, D]` attend to one layer's cache (mask `[B, T]`), laid out by
+    `action_expert.layer_caches(cache, impl)`: for "einsum" head-major keys_t `[B, Hkv, Dh, T]` and values
+    `[B, Hkv, T, Dh]`; for the fused kernels ("xla" | "cudnn") token-major `[B, T, Hkv, Dh]` both.
 
-    Returns `([B, S, D], weights [B, Hq, S, T])`.
+    Returns `([B, S, D], weights [B, Hq, S, T])`; weights are None for the fused kernels.
     """
-    out, weights = attend(project_q(params, x), keys_t.astype(x.dtype), values.astype(x.dtype), mask)
+    q = project_q(params, x)
+    if impl == "einsum":
+        out, weights = attend(q, keys.astype(x.dtype), values.astype(x.dtype), mask)
+    else:
+        out, weights = attend_fused(q, keys, values, mask, impl), None
     return project_out(params, out), weights

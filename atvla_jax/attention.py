@@ -42,6 +42,17 @@ def attend(q: jax.Array, k_t: jax.Array, v: jax.Array, mask: jax.Array | None = 
     return out.transpose(0, 3, 1, 2, 4).reshape(b, s, hq * dh), weights.reshape(b, hq, s, -1)
 
 
+def attend_fused(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, implementation: str):
+    """`attend` as one `jax.nn.dot_product_attention` call (cuDNN's fused kernel with "cudnn"); no weights.
+
+    q `[B, S, Hq, Dh]`, k and v token-major `[B, T, Hkv, Dh]`, mask `[B, T]` or None -> `[B, S, Hq * Dh]`.
+    """
+    b, s, hq, dh = q.shape
+    m = None if mask is None else mask[:, None, None, :]
+    out = jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, implementation=implementation)
+    return out.reshape(b, s, hq * dh)
+
+
 def head_major(k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Keys and values `[B, T, Hkv, Dh]` -> (`k_t [B, Hkv, Dh, T]`, `v [B, Hkv, T, Dh]`), as `attend` reads them."""
     return k.transpose(0, 2, 3, 1), v.transpose(0, 2, 1, 3)
@@ -65,8 +76,12 @@ def project_out(params: dict, o: jax.Array) -> jax.Array:
     return jnp.einsum("bsj,jm->bsm", o, w.reshape(-1, w.shape[-1]).astype(o.dtype))
 
 
-def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None):
-    """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys) -> `[B, S, M]`."""
+def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None,
+                   impl: str = "einsum"):
+    """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys) -> `[B, S, M]`.
+
+    impl: "einsum" (`attend`) or a `jax.nn.dot_product_attention` implementation ("xla" | "cudnn").
+    """
     q, k, v = project_qkv(params, x, kv_heads)
-    out, _ = attend(q, *head_major(k, v), mask)
+    out = attend(q, *head_major(k, v), mask)[0] if impl == "einsum" else attend_fused(q, k, v, mask, impl)
     return project_out(params, out)

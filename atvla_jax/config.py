@@ -11,6 +11,7 @@ import dataclasses
 from typing import NamedTuple
 
 TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
 
 
 class Variant(NamedTuple):
@@ -90,6 +91,8 @@ class Config:
     dtype: str = "float32"  # compute dtype ("float32" | "bfloat16"); softmax, norms and the gate stay f32
     adaln_zero: bool = True  # zero-init the adaLN gates (DiT adaLN-Zero); tests turn it off for random nets
     unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
+    attention_impl: str = "einsum"  # the action expert's attention: "einsum" (ours, `attention.attend`; the
+    # only one that can return weights) or jax.nn.dot_product_attention with implementation "xla" | "cudnn"
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -106,6 +109,8 @@ class Config:
             raise ValueError(f"dtype={self.dtype!r}: expected 'float32' or 'bfloat16'")
         if self.train_switch not in ("label", "gate"):
             raise ValueError(f"train_switch={self.train_switch!r}: expected 'label' or 'gate'")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            raise ValueError(f"attention_impl={self.attention_impl!r}: expected one of {ATTENTION_IMPLS}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps={self.flow_steps} must be >= 1")
 

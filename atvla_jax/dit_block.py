@@ -37,18 +37,20 @@ def _modulate(x, shift, scale):
 
 
 def dit_block(params: dict, x: jax.Array, time_mod: jax.Array, keys: jax.Array, values: jax.Array,
-              mask: jax.Array, cfg: Config, *, return_weights: bool = False):
+              mask: jax.Array, cfg: Config, *, return_weights: bool = False, impl: str = "einsum"):
     """One block.
 
     x `[B, S, D]` (S = 1 + H), time_mod `[B or 1, 9, D]` (shared time modulation), this layer's cache
-    head-major (keys `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), mask `[B, T]`. Returns `[B, S, D]` (and cross-attention weights `[B, Hq, S, T]`).
+    laid out for `impl` (`action_expert.layer_caches`), mask `[B, T]`. Returns `[B, S, D]` (and
+    cross-attention weights `[B, Hq, S, T]`, None for the fused kernels).
     """
     mod = (time_mod + params["modulation"]).astype(x.dtype)
     shift1, scale1, gate1, shift2, scale2, gate2, shift3, scale3, gate3 = (mod[:, i] for i in range(N_MODULATIONS))
     with jax.named_scope("self_attention"):
-        x = x + gate1[:, None] * self_attention(params["self_attn"], _modulate(x, shift1, scale1), cfg.expert_kv_heads)
+        x = x + gate1[:, None] * self_attention(params["self_attn"], _modulate(x, shift1, scale1), cfg.expert_kv_heads,
+                                                  impl=impl)
     with jax.named_scope("adaptive_cross_attention"):
-        y, weights = cross_attention(params["cross_attn"], _modulate(x, shift2, scale2), keys, values, mask)
+        y, weights = cross_attention(params["cross_attn"], _modulate(x, shift2, scale2), keys, values, mask, impl)
         x = x + gate2[:, None] * y
     with jax.named_scope("mlp"):
         x = x + gate3[:, None] * mlp(params["mlp"], _modulate(x, shift3, scale3))

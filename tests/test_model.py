@@ -221,3 +221,17 @@ def test_bf16_serving_matches_f32_roughly(gated):
     assert a16.dtype == jnp.float32
     err = float(jnp.mean(jnp.abs(a16 - a32))) / float(jnp.mean(jnp.abs(a32)))
     assert err < 0.1
+
+
+def test_fused_attention_kernel_gives_the_same_actions_as_ours(gated):
+    """attention_impl="xla" (jax.nn.dot_product_attention, the path "cudnn" takes on GPU) == "einsum"."""
+    cfg, params = gated
+    obs, key = make_obs(21, cfg), jax.random.key(22)
+    cache = policy.slow_stream(params, obs, cfg)
+    a, p = policy.fast_stream(params, cache, obs, key, cfg)
+    fused = dataclasses.replace(cfg, attention_impl="xla")
+    b, q = policy.fast_stream(params, cache, obs, key, fused)
+    assert float(jnp.max(jnp.abs(a - b))) <= 1e-5
+    np.testing.assert_array_equal(p, q)
+    with pytest.raises(ValueError, match="attention_impl"):
+        config.get("sim_small", attention_impl="flash")

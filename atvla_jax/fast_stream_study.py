@@ -1,0 +1,190 @@
+"""Where the fast stream's time goes: timed variants of one config's `fast_stream`, in one process.
+
+    python -m atvla_jax.fast_stream_study [--config go1] [--device gpu] [--dtype bf16] [--iters 100] [--json PATH]
+
+Every variant compiles the same `policy.fast_stream_jit` with other static settings or XLA options and is
+timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_ready`, rotating inputs):
+
+- the Euler loop as `fori_loop` or unrolled (`unroll_steps`);
+- the expert's attention as our einsum kernel or one fused `jax.nn.dot_product_attention` ("cudnn" on GPU);
+- XLA:GPU command buffers (CUDA graphs) also over while loops and conditionals, and for graphs of any size;
+- 1 flow step and half the expert layers, so the per-step and per-layer costs can be read off.
+
+The SlowCache is random with the config's shape (the slow stream is not part of this study). For each
+variant the kernel launches per call are counted from the optimized HLO (fusions, library calls and copies;
+a while body counts once per trip). Prints a table; writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import re
+import sys
+import time
+
+COMMAND_BUFFER_ALL = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+LAUNCH_OPS = ("fusion", "custom-call", "copy", "copy-start", "dynamic-update-slice", "dynamic-slice", "gather",
+              "scatter", "sort", "reduce", "convolution", "dot", "transpose", "broadcast", "iota", "concatenate")
+
+
+def count_launches(hlo_text: str) -> int:
+    """Kernel launches per call of an optimized HLO module (approximate: one per fusion / library call /
+    unfused op in the entry computation and in while bodies, times the loop's known trip count)."""
+    comps, name, body = {}, None, []
+    for line in hlo_text.splitlines():
+        m = re.match(r"^(ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+        if m and not line.startswith(" "):
+            name, body = ("ENTRY" if m.group(1) else m.group(2)), []
+            continue
+        if line.startswith("}"):
+            if name is not None:
+                comps[name] = body
+            name = None
+            continue
+        if name is not None:
+            body.append(line)
+
+    def op(line):
+        m = re.search(r"=.*?\b([a-z][\w\-]*)\(", line)
+        return m.group(1) if m else None
+
+    def launches(comp: str, seen=()) -> int:
+        if comp not in comps or comp in seen:
+            return 0
+        total = 0
+        for line in comps[comp]:
+            o = op(line)
+            if o in LAUNCH_OPS:
+                total += 1
+            elif o == "while":
+                trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                n = int(trips.group(1)) if trips else 1
+                b = re.search(r"body=%?([\w.\-]+)", line)
+                c = re.search(r"condition=%?([\w.\-]+)", line)
+                total += n * launches(b.group(1), seen + (comp,)) + (n + 1) * launches(c.group(1), seen + (comp,))
+            elif o in ("call", "conditional"):
+                for callee in re.findall(r"(?:to_apply|calls|branch_computations=\{)[=%]*([\w.\-]+)", line):
+                    total += launches(callee, seen + (comp,))
+        return total
+
+    return launches("ENTRY")
+
+
+def variants(device: str, cfg):
+    """(name, config overrides, XLA compiler options) of every timed variant on this device."""
+    out = [("baseline: fori_loop, einsum attention", {}, {}),
+           ("unrolled Euler steps", {"unroll_steps": True}, {})]
+    if device == "gpu":
+        graphs = {"xla_gpu_enable_command_buffer": COMMAND_BUFFER_ALL, "xla_gpu_graph_min_graph_size": 1}
+        out += [
+            ("fori_loop + CUDA graphs incl. while", {}, graphs),
+            ("unrolled + CUDA graphs", {"unroll_steps": True}, graphs),
+            ("unrolled + cuDNN fused attention", {"unroll_steps": True, "attention_impl": "cudnn"}, {}),
+            ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "attention_impl": "cudnn"}, graphs),
+        ]
+    else:
+        out.append(("unrolled + XLA fused attention", {"unroll_steps": True, "attention_impl": "xla"}, {}))
+    out += [("1 flow step (unrolled)", {"unroll_steps": True, "flow_steps": 1}, {}),
+            (f"{cfg.expert_layers // 2} expert layers (unrolled)",
+             {"unroll_steps": True, "expert_layers": cfg.expert_layers // 2}, {})]
+    return out
+
+
+def run(args):
+    if args.xla_flags:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
+    import jax
+    jax.config.update("jax_platforms", "cuda" if args.device == "gpu" else "cpu")
+    import jax.numpy as jnp
+    import numpy as np
+
+    from atvla_jax import config, observations, policy
+    from atvla_jax.serve_bench import percentiles, random_obs, time_calls, tree_bytes
+    from atvla_jax.slow_cache import SlowCache
+
+    device = jax.devices()[0]
+    dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
+    cfg = config.get(args.config, variant=args.variant, dtype=dtype)
+    print(f"[fast_stream_study] {cfg.name} {cfg.variant} on {device.platform}:{device.device_kind}, "
+          f"jax {jax.__version__}, {dtype}, batch {args.batch}", flush=True)
+    # Only the fast-stream parts are used: a 1-layer slow stream keeps the host-side init short.
+    small_slow = dataclasses.replace(cfg, slow_layers=1, vit_layers=0, vocab_size=8)
+    params = policy.init(jax.random.key(0), small_slow)
+    params = {k: v for k, v in params.items() if k not in ("slow", "cache_projection")}
+    params = jax.device_put(policy.cast_params(params, jnp.dtype(dtype)), device)
+    rng = np.random.default_rng(0)
+    shape = (cfg.expert_layers, args.batch, cfg.n_slow_tokens, cfg.expert_kv_heads, cfg.expert_head_dim)
+    caches = [SlowCache(keys=jnp.asarray(rng.standard_normal(shape), dtype),
+                        values=jnp.asarray(rng.standard_normal(shape), dtype),
+                        mask=jnp.asarray(np.arange(cfg.n_slow_tokens) < cfg.n_slow_tokens - 4)[None].repeat(args.batch, 0))
+              for _ in range(2)]
+    fast_in = [observations.select_fast(jax.device_put(random_obs(cfg, args.batch, s), device), cfg) for s in range(2)]
+    keys = list(jax.random.split(jax.random.key(1), 2))
+    print(f"[fast_stream_study] action expert {sum(x.size for x in jax.tree.leaves(params['expert'])) / 1e6:.0f}M "
+          f"params, SlowCache {tree_bytes(caches[0]) / 2**20:.0f} MiB", flush=True)
+
+    rows = []
+    for name, overrides, options in variants(args.device, cfg):
+        vcfg = dataclasses.replace(cfg, **overrides)
+        p = params
+        if vcfg.expert_layers != cfg.expert_layers:
+            p = {**params, "expert": {**params["expert"], "blocks": params["expert"]["blocks"][:vcfg.expert_layers]}}
+        cs = [c._replace(keys=c.keys[:vcfg.expert_layers], values=c.values[:vcfg.expert_layers]) for c in caches]
+        row = {"variant": name, "overrides": overrides, "compiler_options": options}
+        try:
+            t0 = time.perf_counter()
+            compiled = policy.fast_stream_jit.lower(p, cs[0], fast_in[0], keys[0], cfg=vcfg).compile(
+                compiler_options=options or None)
+            row["compile_s"] = time.perf_counter() - t0
+            try:
+                row["launches"] = count_launches(compiled.as_text())
+            except Exception as e:  # the HLO text is best-effort
+                row["launches_error"] = repr(e)
+            sets = [(p, c, f, k) for c, f, k in zip(cs, fast_in, keys)]
+            row.update(percentiles(time_calls(compiled, sets, args.warmup, args.iters)))
+        except Exception as e:  # a variant this backend can't build is reported, not fatal
+            row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
+        rows.append(row)
+        if "error" in row:
+            print(f"  {name:44s} ERROR {row['error']}", flush=True)
+        else:
+            print(f"  {name:44s} p50 {row['p50_ms']:8.3f} ms  p90 {row['p90_ms']:8.3f}  min {row['min_ms']:8.3f}  "
+                  f"launches {row.get('launches', '?')}  compile {row['compile_s']:.1f} s", flush=True)
+
+    result = {"config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",
+              "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
+              "expert_layers": cfg.expert_layers, "iters": args.iters, "load_average_1_5_15": list(os.getloadavg()),
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
+    path = args.json or f"fast_stream_study_{cfg.name}_{args.device}.json"
+    with open(path, "w") as fh:
+        json.dump(result, fh, indent=1)
+    print(f"\nfast stream variants: {cfg.name}, {result['device']}, {dtype}, batch {args.batch}")
+    print(f"{'variant':44s} {'p50 ms':>8s} {'p90 ms':>8s} {'launches':>9s} {'compile s':>9s}")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['variant']:44s} {'error':>8s}")
+        else:
+            print(f"{r['variant']:44s} {r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r.get('launches', -1):9d} "
+                  f"{r['compile_s']:9.1f}")
+    print(f"json: {path}")
+    return result
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m atvla_jax.fast_stream_study", description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="go1")
+    p.add_argument("--variant", default="Ex3")
+    p.add_argument("--device", choices=("cpu", "gpu"), default="gpu")
+    p.add_argument("--dtype", choices=("bf16", "f32"), default="bf16")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--iters", type=int, default=100)
+    p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--xla-flags", default="", help="appended to XLA_FLAGS before the backend starts")
+    p.add_argument("--json", default=None)
+    run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
