@@ -101,7 +101,7 @@ def run(args):
     import numpy as np
 
     from atvla_jax import config, observations, policy
-    from atvla_jax.serve_bench import percentiles, random_obs, time_calls, tree_bytes
+    from atvla_jax.serve_bench import measure_bandwidth, peak_memory, percentiles, random_obs, time_calls, tree_bytes
     from atvla_jax.slow_cache import SlowCache
 
     device = jax.devices()[0]
@@ -153,10 +153,19 @@ def run(args):
             print(f"  {name:44s} p50 {row['p50_ms']:8.3f} ms  p90 {row['p90_ms']:8.3f}  min {row['min_ms']:8.3f}  "
                   f"launches {row.get('launches', '?')}  compile {row['compile_s']:.1f} s", flush=True)
 
+    # the bytes floor: every step reads the fast-stream weights and the SlowCache once
+    bandwidth = measure_bandwidth(args.device)
+    step_bytes = tree_bytes(params) + tree_bytes(caches[0])
+    floor_ms = cfg.flow_steps * step_bytes / bandwidth * 1e3
+    memory = peak_memory(device)
+    print(f"[fast_stream_study] read bandwidth {bandwidth / 1e9:.0f} GB/s; {cfg.flow_steps} steps x "
+          f"{step_bytes / 2**20:.0f} MiB -> bytes floor {floor_ms:.3f} ms; peak memory {memory['peak_bytes'] / 2**20:.0f} MiB",
+          flush=True)
     result = {"config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",
               "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
               "expert_layers": cfg.expert_layers, "iters": args.iters, "load_average_1_5_15": list(os.getloadavg()),
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "read_bandwidth_GBps": bandwidth / 1e9,
+              "bytes_per_step": step_bytes, "bytes_floor_ms": floor_ms, "peak_memory": memory, "rows": rows}
     path = args.json or f"fast_stream_study_{cfg.name}_{args.device}.json"
     with open(path, "w") as fh:
         json.dump(result, fh, indent=1)
@@ -168,6 +177,7 @@ def run(args):
         else:
             print(f"{r['variant']:44s} {r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r.get('launches', -1):9d} "
                   f"{r['compile_s']:9.1f}")
+    print(f"bytes floor ({cfg.flow_steps} steps): {floor_ms:.3f} ms at {bandwidth / 1e9:.0f} GB/s")
     print(f"json: {path}")
     return result
 

@@ -2,6 +2,7 @@
 
     python -m atvla_jax.serve_bench [--config sim_small|sim|go1] [--device cpu|gpu] [--dtype bf16|f32]
                                     [--steps N] [--batch B] [--iters N] [--json PATH] [--xla-flags "..."]
+                                    [--unroll-steps] [--attention-impl einsum|xla|cudnn]
 
 Latency: p50/p90/p99 over `--iters` (>= 100) calls after warm-up, each timed with `block_until_ready`;
 fresh inputs per call (keys and states rotate through pre-placed device arrays, so nothing is copied
@@ -35,6 +36,8 @@ def parse_args(argv=None):
     p.add_argument("--json", default=None, help="write the results here (default: serve_bench_<config>_<device>.json)")
     p.add_argument("--xla-flags", default="", help="appended to XLA_FLAGS before the backend starts")
     p.add_argument("--unroll-steps", action="store_true", help="straight-line Euler steps instead of fori_loop")
+    p.add_argument("--attention-impl", default="einsum", choices=("einsum", "xla", "cudnn"),
+                   help="the action expert's attention kernel (cudnn: GPU only)")
     return p.parse_args(argv)
 
 
@@ -152,7 +155,8 @@ def run(args):
 
     device = jax.devices()[0]
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
-    overrides = {"variant": args.variant, "dtype": dtype, "unroll_steps": args.unroll_steps}
+    overrides = {"variant": args.variant, "dtype": dtype, "unroll_steps": args.unroll_steps,
+                 "attention_impl": args.attention_impl}
     if args.steps is not None:
         overrides["flow_steps"] = args.steps
     cfg = config.get(args.config, **overrides)

@@ -42,6 +42,7 @@ def bench_task(name: str, counts, iters: int = 5, image_size: int = 32) -> dict:
 
   render = jax.jit(jax.vmap(cams))
   res = {"task": name, "substeps": env.cfg.substeps, "image_size": image_size, "by_envs": {}}
+  t_task = time.perf_counter()
   for i, n in enumerate(counts):
     s = reset(jax.random.split(jax.random.PRNGKey(0), n))
     a = jnp.broadcast_to(jnp.asarray(HOME_ACTION), (n, 14))
@@ -54,11 +55,13 @@ def bench_task(name: str, counts, iters: int = 5, image_size: int = 32) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(render(s))
     render_compile_s = time.perf_counter() - t0
-    dr = _timed(render, s, iters=max(1, iters // 2))
+    dr = _timed(render, s, iters=iters)
     res["by_envs"][str(n)] = {
         "physics_steps_per_s": n * env.cfg.substeps / dt, "control_steps_per_s": n / dt,
         "camera_frames_per_s": 3 * n / dr, "step_ms": 1e3 * dt, "render_ms": 1e3 * dr,
         "step_compile_s": compile_s, "render_compile_s": render_compile_s}
+    print(f"  [{name}] {n} envs measured ({time.perf_counter() - t_task:.0f} s so far)", file=sys.stderr, flush=True)
+  res["wall_s"] = time.perf_counter() - t_task
   return res
 
 
@@ -81,7 +84,7 @@ def main(argv=None) -> int:
   for t in tasks:
     r = bench_task(t, a.envs, a.iters, a.image_size)
     out["results"].append(r)
-    print(f"{t}: first jit {r['first_jit_s']:.1f} s", flush=True)
+    print(f"{t}: first jit {r['first_jit_s']:.1f} s (task total {r['wall_s']:.0f} s)", flush=True)
     for n, v in r["by_envs"].items():
       print(f"  {n:>5s} envs: {v['physics_steps_per_s']:10.0f} physics steps/s  "
             f"{v['control_steps_per_s']:9.0f} control steps/s  {v['camera_frames_per_s']:9.0f} camera frames/s",

@@ -5,8 +5,9 @@ episode) over 64 envs never returns: `block_until_ready` waits forever while eve
 thread sits idle (gdb: all in `Eigen::ThreadPool::WaitForWork`). 8 and 32 envs run fine. It
 hung in 6 of 6 tries (stamp, 64 envs) and ran in 2 of 2 with
 `--xla_cpu_enable_concurrency_optimized_scheduler=false`, which only changes the order XLA:CPU
-schedules independent thunks in. `apply()` adds that flag to `XLA_FLAGS` unless the user set it;
-it must run before JAX creates its CPU backend, so `envs_mjx` calls it on import.
+schedules independent thunks in. `apply()` adds that flag to `XLA_FLAGS` unless the user set it
+(or set `ENVS_MJX_NO_XLA_WORKAROUND=1`, for a jaxlib that no longer knows the flag); it must run
+before JAX creates its CPU backend, so `envs_mjx` calls it on import.
 """
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 def apply() -> bool:
   """Add `FLAG` to `XLA_FLAGS` (idempotent). Returns whether the flag is in effect."""
   flags = os.environ.get("XLA_FLAGS", "")
+  if os.environ.get("ENVS_MJX_NO_XLA_WORKAROUND") == "1":
+    return False
   if "xla_cpu_enable_concurrency_optimized_scheduler" in flags:
     return FLAG in flags.split()
   bridge = sys.modules.get("jax._src.xla_bridge")
