@@ -115,7 +115,8 @@ class SceneBuilder:
     self.equalities.append(xml)
 
   def add_pair(self, geom1: str, geom2: str, *, friction: Sequence[float] | None = None,
-               solref: Sequence[float] | None = None, condim: int = 3, margin: float = 0.0) -> None:
+               solref: Sequence[float] | None = None, solimp: Sequence[float] | None = None, condim: int = 3,
+               margin: float = 0.0) -> None:
     """An explicit collision pair. `friction` is (slide, slide, spin, roll, roll) or (slide,)."""
     attrs = f'geom1="{geom1}" geom2="{geom2}" condim="{condim}"'
     if friction is not None:
@@ -125,6 +126,8 @@ class SceneBuilder:
       attrs += f' friction="{_fmt(f)}"'
     if solref is not None:
       attrs += f' solref="{_fmt(solref)}"'
+    if solimp is not None:
+      attrs += f' solimp="{_fmt(solimp)}"'
     if margin:
       attrs += f' margin="{margin}"'
     self.pairs.append(f"<pair {attrs}/>")
