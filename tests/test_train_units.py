@@ -183,3 +183,15 @@ def test_dataset_batches_follow_the_offset_contract(tmp_path):
     # stats come from the valid frames only (episode 2 has 5 of 12)
     valid = np.concatenate([d["action"][e, :L[e]] for e in range(ds.num_episodes)])
     np.testing.assert_allclose(s.action_mean, valid.mean(0), rtol=1e-4, atol=1e-6)
+
+
+def test_open_loop_action_errors_are_in_world_units():
+    import numpy as np
+    from train.open_loop import action_errors
+    demo = np.zeros((2, 14))
+    pred = demo.copy()
+    pred[:, 7:10] = [0.003, 0.004, 0.0]  # right arm 5 mm off
+    pred[:, 13] = 0.5
+    err = action_errors(pred, demo)
+    assert abs(err["right_pos_mm"] - 5.0) < 1e-9 and err["left_pos_mm"] == 0.0 and err["right_grip"] == 0.5
+    assert action_errors(pred, demo, mask=np.zeros(2, bool)) == {}
