@@ -11,14 +11,17 @@ from envs_mjx import tactile
 PAD_HALF = (0.02, 0.02)
 
 # A static pad facing up (its frame rotated 180 deg about x, so pad +z points down, into the
-# "finger"), and a free box resting on it.
+# "finger"), and a free box resting on it. MuJoCo's standard pair impedance (solimp 0.9 0.95): with a
+# near-rigid one (0.99 0.999) the four box-box contact points penetrate only microns, some open and
+# close from step to step and the reading chatters between 6 and 15 N around the 9.81 N mean (seen on
+# this CPU; the same mechanism threw cubes out of the pick_place grasp, see docs/sim.md).
 XML = """
 <mujoco>
   <compiler angle="radian"/>
   <option timestep="0.002" cone="pyramidal"/>
   <asset><material name="flat"/></asset>
   <default><geom contype="0" conaffinity="0" material="flat"/>
-    <pair solref="0.008 1" solimp="0.99 0.999 0.001"/></default>
+    <pair solref="0.008 1" solimp="0.9 0.95 0.001"/></default>
   <worldbody>
     <geom name="pad" type="box" size="{pad} {pad} 0.003" pos="0 0 -0.003" euler="3.14159265 0 0"/>
     <body name="box" pos="0 0 {z}"><freejoint/>{load}</body>
