@@ -43,14 +43,15 @@ def expert_attention(cfg: Config, return_weights: bool = False) -> str:
     return "einsum" if return_weights else cfg.attention_impl
 
 
-def layer_caches(cache: SlowCache, impl: str = "einsum") -> list[tuple[jax.Array, jax.Array]]:
-    """Split the cache into per-layer (keys, values) laid out for `impl`: "einsum" head-major
-    (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the fused kernels token-major `[B, T, Hkv, Dh]`.
+def layer_caches(cache: SlowCache, cfg: Config, return_weights: bool = False) -> list[tuple[jax.Array, jax.Array]]:
+    """Split the cache into per-layer (keys, values) laid out for the attention `action_expert` will run
+    (`expert_attention`): "einsum" head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the fused
+    kernels token-major `[B, T, Hkv, Dh]`.
 
     Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache.
     """
     n = cache.keys.shape[0]
-    if impl != "einsum":
+    if expert_attention(cfg, return_weights) != "einsum":
         return [(cache.keys[i], cache.values[i]) for i in range(n)]
     return [head_major(cache.keys[i], cache.values[i]) for i in range(n)]
 
@@ -60,7 +61,7 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
     """Predict the flow velocity.
 
     cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
-    `[B or 1, 2, D]`, layers_kv per layer from `layer_caches(cache, expert_attention(cfg, return_weights))`,
+    `[B or 1, 2, D]`, layers_kv per layer from `layer_caches(cache, cfg, return_weights)`,
     mask `[B, T]`.
     Returns v `[B, H, A]` f32 (and cross-attention weights `[L, B, Hq, 1+H, T]` if `return_weights`).
     """

@@ -32,7 +32,7 @@ def init_cross_attention(key, cfg: Config) -> dict:
 def cross_attention(params: dict, x: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array,
                     impl: str = "einsum"):
     """Expert tokens `x [B, S, D]` attend to one layer's cache (mask `[B, T]`), laid out by
-    `action_expert.layer_caches(cache, impl)`: for "einsum" head-major keys_t `[B, Hkv, Dh, T]` and values
+    `action_expert.layer_caches`: for "einsum" head-major keys_t `[B, Hkv, Dh, T]` and values
     `[B, Hkv, T, Dh]`; for the fused kernels ("xla" | "cudnn") token-major `[B, T, Hkv, Dh]` both.
 
     Returns `([B, S, D], weights [B, Hq, S, T])`; weights are None for the fused kernels.

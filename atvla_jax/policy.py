@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from atvla_jax import observations
-from atvla_jax.action_expert import action_expert, expert_attention, init_action_expert, layer_caches, time_conditioning
+from atvla_jax.action_expert import action_expert, init_action_expert, layer_caches, time_conditioning
 from atvla_jax.config import Config
 from atvla_jax.fast_stream import fast_stream as _fast_stream
 from atvla_jax.fast_stream import fast_tokens, query_switch
@@ -136,7 +136,7 @@ def loss(params: dict, batch: dict, key, cfg: Config):
     noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
     x_t, u = interpolate(actions, noise, t)
     block_mod, final_mod = time_conditioning(params["expert"], t, cfg)  # [B, 9, D], [B, 2, D]
-    v = action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, expert_attention(cfg)), cache.mask, cfg)
+    v = action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, cfg), cache.mask, cfg)
     l_a = flow_matching_loss(v, u, batch["action_mask"])
     metrics = {"action_loss": l_a}
     total = l_a
@@ -159,7 +159,7 @@ def _maps_impl(params, obs_slow, obs_fast, key, cfg):
     cond, prob = query_switch(state_token, tactile_token, logit, cfg)
     block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)
     noise = jax.random.normal(key, (b, cfg.chunk, cfg.action_dim), jnp.float32)
-    layers_kv = layer_caches(cache)
+    layers_kv = layer_caches(cache, cfg, return_weights=True)
 
     def step(x, i):
         v, w = action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], layers_kv,

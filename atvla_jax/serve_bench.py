@@ -22,6 +22,8 @@ import resource
 import sys
 import time
 
+from atvla_jax.config import ATTENTION_IMPLS
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m atvla_jax.serve_bench", description=__doc__.splitlines()[0])
@@ -36,7 +38,7 @@ def parse_args(argv=None):
     p.add_argument("--json", default=None, help="write the results here (default: serve_bench_<config>_<device>.json)")
     p.add_argument("--xla-flags", default="", help="appended to XLA_FLAGS before the backend starts")
     p.add_argument("--unroll-steps", action="store_true", help="straight-line Euler steps instead of fori_loop")
-    p.add_argument("--attention-impl", default="einsum", choices=("einsum", "xla", "cudnn"),
+    p.add_argument("--attention-impl", default="einsum", choices=ATTENTION_IMPLS,
                    help="the action expert's attention kernel (cudnn: GPU only)")
     return p.parse_args(argv)
 

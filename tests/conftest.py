@@ -5,6 +5,4 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
-import envs_mjx.xla_cpu  # noqa: E402  (adds the XLA:CPU deadlock workaround before JAX starts)
-
-envs_mjx.xla_cpu.apply()
+import envs_mjx  # noqa: E402,F401  (its import adds the XLA:CPU deadlock workaround before JAX starts)

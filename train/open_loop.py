@@ -34,7 +34,6 @@ def action_errors(pred, demo, mask=None) -> dict:
 
 def run(model: str, demos: str, frames: int, tasks=None, seed: int = 0, batch: int = 32) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from train import policy
@@ -55,7 +54,7 @@ def run(model: str, demos: str, frames: int, tasks=None, seed: int = 0, batch: i
         key, k = jax.random.split(key)
         actions, _ = policy.fast_stream(lp.params, cache, m["fast"], k, cfg)
         s = lp.stats
-        preds.append(np.asarray(denormalize(actions[:, 0], jnp.asarray(s.action_mean), jnp.asarray(s.action_std))))
+        preds.append(denormalize(np.asarray(actions[:, 0]), s.action_mean, s.action_std))
         demo_actions.append(denormalize(b["actions"][:, 0], s.action_mean, s.action_std))
         states.append(denormalize(b["fast"]["state"], s.state_mean, s.state_std))
         contact.append(b["contact"] > 0.5)
