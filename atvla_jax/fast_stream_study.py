@@ -92,6 +92,24 @@ def variants(device: str, cfg):
     return out
 
 
+def serve_bench_args(overrides: dict, options: dict) -> list[str]:
+    """The `serve_bench` arguments that run a variant's settings (None when it changes the model's shape)."""
+    if set(overrides) - {"unroll_steps", "attention_impl"}:
+        return None
+    out = ["--unroll-steps"] if overrides.get("unroll_steps") else []
+    if "attention_impl" in overrides:
+        out += ["--attention-impl", overrides["attention_impl"]]
+    if options:
+        out += ["--xla-flags", " ".join(f"--{k}={v}" for k, v in options.items())]
+    return out
+
+
+def best_serve_bench_args(result: dict) -> list[str]:
+    """The serve_bench arguments of the fastest same-shape variant in a study result."""
+    rows = [r for r in result["rows"] if "p50_ms" in r and r.get("serve_bench_args") is not None]
+    return min(rows, key=lambda r: r["p50_ms"])["serve_bench_args"] if rows else []
+
+
 def run(args):
     if args.xla_flags:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
@@ -125,14 +143,20 @@ def run(args):
     print(f"[fast_stream_study] action expert {sum(x.size for x in jax.tree.leaves(params['expert'])) / 1e6:.0f}M "
           f"params, SlowCache {tree_bytes(caches[0]) / 2**20:.0f} MiB", flush=True)
 
-    rows = []
+    path = args.json or f"fast_stream_study_{cfg.name}_{args.device}.json"
+    result = {"config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",
+              "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
+              "expert_layers": cfg.expert_layers, "iters": args.iters, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "complete": False, "rows": []}
+    rows = result["rows"]
     for name, overrides, options in variants(args.device, cfg):
         vcfg = dataclasses.replace(cfg, **overrides)
         p = params
         if vcfg.expert_layers != cfg.expert_layers:
             p = {**params, "expert": {**params["expert"], "blocks": params["expert"]["blocks"][:vcfg.expert_layers]}}
         cs = [c._replace(keys=c.keys[:vcfg.expert_layers], values=c.values[:vcfg.expert_layers]) for c in caches]
-        row = {"variant": name, "overrides": overrides, "compiler_options": options}
+        row = {"variant": name, "overrides": overrides, "compiler_options": options,
+               "serve_bench_args": serve_bench_args(overrides, options)}
         try:
             t0 = time.perf_counter()
             compiled = policy.fast_stream_jit.lower(p, cs[0], fast_in[0], keys[0], cfg=vcfg).compile(
@@ -152,6 +176,7 @@ def run(args):
         else:
             print(f"  {name:44s} p50 {row['p50_ms']:8.3f} ms  p90 {row['p90_ms']:8.3f}  min {row['min_ms']:8.3f}  "
                   f"launches {row.get('launches', '?')}  compile {row['compile_s']:.1f} s", flush=True)
+        _write(path, result)  # each finished variant is kept, even if a time box stops the study later
 
     # the bytes floor: every step reads the fast-stream weights and the SlowCache once
     bandwidth = measure_bandwidth(args.device)
@@ -161,14 +186,10 @@ def run(args):
     print(f"[fast_stream_study] read bandwidth {bandwidth / 1e9:.0f} GB/s; {cfg.flow_steps} steps x "
           f"{step_bytes / 2**20:.0f} MiB -> bytes floor {floor_ms:.3f} ms; peak memory {memory['peak_bytes'] / 2**20:.0f} MiB",
           flush=True)
-    result = {"config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",
-              "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
-              "expert_layers": cfg.expert_layers, "iters": args.iters, "load_average_1_5_15": list(os.getloadavg()),
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "read_bandwidth_GBps": bandwidth / 1e9,
-              "bytes_per_step": step_bytes, "bytes_floor_ms": floor_ms, "peak_memory": memory, "rows": rows}
-    path = args.json or f"fast_stream_study_{cfg.name}_{args.device}.json"
-    with open(path, "w") as fh:
-        json.dump(result, fh, indent=1)
+    result.update(complete=True, load_average_1_5_15=list(os.getloadavg()), read_bandwidth_GBps=bandwidth / 1e9,
+                  bytes_per_step=step_bytes, bytes_floor_ms=floor_ms, peak_memory=memory,
+                  best_serve_bench_args=best_serve_bench_args(result))
+    _write(path, result)
     print(f"\nfast stream variants: {cfg.name}, {result['device']}, {dtype}, batch {args.batch}")
     print(f"{'variant':44s} {'p50 ms':>8s} {'p90 ms':>8s} {'launches':>9s} {'compile s':>9s}")
     for r in rows:
@@ -180,6 +201,11 @@ def run(args):
     print(f"bytes floor ({cfg.flow_steps} steps): {floor_ms:.3f} ms at {bandwidth / 1e9:.0f} GB/s")
     print(f"json: {path}")
     return result
+
+
+def _write(path: str, result: dict):
+    with open(path, "w") as fh:
+        json.dump(result, fh, indent=1)
 
 
 def main(argv=None):
