@@ -1,8 +1,11 @@
-"""The kernel-launch count of `fast_stream_study` counts a while body once per trip."""
+"""`fast_stream_study`: the kernel-launch count counts a while body once per trip; the fastest variant's
+settings map onto serve_bench's arguments."""
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.fast_stream_study import count_launches
+from atvla_jax.fast_stream_study import best_serve_bench_args, count_launches, serve_bench_args, variants
+from atvla_jax import config
+from atvla_jax.serve_bench import parse_args
 
 
 def _compiled(unroll: bool):
@@ -23,3 +26,17 @@ def test_fori_loop_launches_count_each_trip_like_the_unrolled_program():
     assert unrolled >= 10  # a matmul and a fused tanh + add per step
     # counted once per trip (plus the loop's own counter and condition), not once per loop
     assert unrolled <= looped <= unrolled + 3 * 6
+
+
+def test_best_variant_becomes_serve_bench_arguments_that_parse():
+    rows = []
+    for i, (name, overrides, options) in enumerate(variants("gpu", config.get("sim_small"))):
+        rows.append({"variant": name, "p50_ms": 10.0 - i, "serve_bench_args": serve_bench_args(overrides, options)})
+    # the shape-changing variants (1 flow step, half the layers) are fastest here but cannot be served as go1
+    assert rows[-1]["serve_bench_args"] is None and rows[-2]["serve_bench_args"] is None
+    best = best_serve_bench_args({"rows": rows})
+    assert best[:3] == ["--unroll-steps", "--attention-impl", "cudnn"]
+    assert best[3] == "--xla-flags" and "--xla_gpu_enable_command_buffer=" in best[4]
+    assert best_serve_bench_args({"rows": [{"variant": "x", "error": "boom", "serve_bench_args": []}]}) == []
+    args = parse_args(["--config", "go1", *best])  # serve_bench reads them back as the same settings
+    assert args.unroll_steps and args.attention_impl == "cudnn" and args.xla_flags == best[4]
