@@ -8,6 +8,7 @@ timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_rea
 - the Euler loop as `fori_loop` or unrolled (`unroll_steps`);
 - the expert's attention as our einsum kernel or one fused `jax.nn.dot_product_attention` ("cudnn" on GPU);
 - XLA:GPU command buffers (CUDA graphs) also over while loops and conditionals, and for graphs of any size;
+  with them, GEMMs by cuBLAS instead of XLA's Triton emitter (M = 1 + H rows is a skinny GEMM);
 - 1 flow step and half the expert layers, so the per-step and per-layer costs can be read off.
 
 The SlowCache is random with the config's shape (the slow stream is not part of this study). For each
@@ -81,6 +82,8 @@ def variants(device: str, cfg):
         out += [
             ("fori_loop + CUDA graphs incl. while", {}, graphs),
             ("unrolled + CUDA graphs", {"unroll_steps": True}, graphs),
+            ("unrolled + CUDA graphs, cuBLAS GEMMs", {"unroll_steps": True},
+             {**graphs, "xla_gpu_enable_triton_gemm": False}),
             ("unrolled + cuDNN fused attention", {"unroll_steps": True, "attention_impl": "cudnn"}, {}),
             ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "attention_impl": "cudnn"}, graphs),
         ]
@@ -100,7 +103,8 @@ def serve_bench_args(overrides: dict, options: dict) -> list[str]:
     if "attention_impl" in overrides:
         out += ["--attention-impl", overrides["attention_impl"]]
     if options:
-        out += ["--xla-flags", " ".join(f"--{k}={v}" for k, v in options.items())]
+        flag = lambda v: str(v).lower() if isinstance(v, bool) else v  # noqa: E731  (XLA_FLAGS spells true/false)
+        out += ["--xla-flags", " ".join(f"--{k}={flag(v)}" for k, v in options.items())]
     return out
 
 
