@@ -195,3 +195,29 @@ def test_open_loop_action_errors_are_in_world_units():
     err = action_errors(pred, demo)
     assert abs(err["right_pos_mm"] - 5.0) < 1e-9 and err["left_pos_mm"] == 0.0 and err["right_grip"] == 0.5
     assert action_errors(pred, demo, mask=np.zeros(2, bool)) == {}
+
+
+def test_relative_actions_decode_to_the_demo_targets(tmp_path):
+    """Relative chunks (pose dims minus the fast frame's state, grip absolute) decode back to the demo's
+    absolute targets; the stats say which action space they belong to and survive the checkpoint JSON."""
+    from train.action_space import GRIP_DIMS, decode, to_absolute, to_relative
+    from train.normalization import NormStats, denormalize
+    root = write_synthetic_shards(str(tmp_path / "demos"), episodes=3, horizon=12, lengths=[12, 7, 5])
+    ds = DemoDataset(root, tactile_format=None, relative_chunk=6)
+    s = ds.stats
+    assert s.relative_actions and not DemoDataset(root, tactile_format=None).stats.relative_actions
+    b = ds.sample(np.random.default_rng(2), 64, chunk=6, dual_stream=True)
+    d, L = ds.data, ds.length
+    state = denormalize(b["fast"]["state"], s.state_mean, s.state_std)
+    absolute = decode(b["actions"], state, s)
+    for i in range(64):
+        e, f = b["episode"][i], b["frame"][i]
+        np.testing.assert_allclose(absolute[i], d["action"][e, np.minimum(f + np.arange(6), L[e] - 1)], atol=1e-5)
+    rel = to_relative(d["action"][0, None, :6], d["state"][0, 0])
+    np.testing.assert_array_equal(rel[..., GRIP_DIMS], d["action"][0, None, :6][..., GRIP_DIMS])
+    assert np.abs(rel[..., :6] - (d["action"][0, :6, :6] - d["state"][0, 0, :6])).max() < 1e-6
+    np.testing.assert_allclose(to_absolute(rel, d["state"][0, 0]), d["action"][0, None, :6], atol=1e-6)
+    back = NormStats.from_json(s.to_json())
+    assert back.relative_actions is True and np.array_equal(back.action_std, s.action_std)
+    old = {k: v for k, v in s.to_json().items() if k != "relative_actions"}  # checkpoints from before the flag
+    assert NormStats.from_json(old).relative_actions is False

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from train.action_space import to_relative
 from train.normalization import NormStats, compute_stats, normalize
 
 TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
@@ -46,7 +47,10 @@ def chunk_indices(fast_t: np.ndarray, length: np.ndarray, chunk: int):
 class DemoDataset:
     """The episodes of the selected tasks, held in host memory (only the fields the model reads)."""
 
-    def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", with_images: bool = True):
+    def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", with_images: bool = True,
+                 relative_chunk: int = 0):
+        """`relative_chunk` H > 0: `self.stats` for relative actions (`train.action_space`), over every valid
+        frame's H-step chunk; 0: absolute actions."""
         with open(os.path.join(root, "manifest.json")) as f:
             self.manifest = json.load(f)
         self.root = root
@@ -76,10 +80,23 @@ class DemoDataset:
         self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
         self.num_episodes, self.horizon = self.data["action"].shape[:2]
         valid = np.arange(self.horizon)[None, :] < self.length[:, None]
-        self.stats = compute_stats(self.data["state"][valid], self.data["action"][valid])
+        if relative_chunk:
+            self.stats = compute_stats(self.data["state"][valid], self._relative_chunks(relative_chunk), True)
+        else:
+            self.stats = compute_stats(self.data["state"][valid], self.data["action"][valid])
         # task-balanced sampling: pick a task uniformly, then one of its episodes
         tid = self.data["task_id"]
         self._episodes_by_task = [np.flatnonzero(tid == t) for t in np.unique(tid)]
+
+    def _relative_chunks(self, chunk: int) -> np.ndarray:
+        """Every valid frame's chunk relative to its state `[frames, H, 14]` (chunk steps past the end repeat
+        the last action, as in `sample`)."""
+        out = []
+        for ep, n in enumerate(self.length):
+            t = np.arange(n)
+            idx, _ = chunk_indices(t, np.full(n, n), chunk)
+            out.append(to_relative(self.data["action"][ep][idx], self.data["state"][ep][t]))
+        return np.concatenate(out)
 
     def sample(self, rng: np.random.Generator, batch_size: int, chunk: int, dual_stream: bool,
                stats: NormStats | None = None) -> dict:
@@ -100,7 +117,10 @@ class DemoDataset:
         fast = {"state": normalize(d["state"][ep, fast_t], stats.state_mean, stats.state_std).astype(np.float32)}
         if self.tactile_format:
             fast["tactile"] = {self.tactile_format: d[self.tactile_format][ep, fast_t]}
-        actions = normalize(d["action"][ep[:, None], idx], stats.action_mean, stats.action_std)
+        actions = d["action"][ep[:, None], idx]
+        if stats.relative_actions:
+            actions = to_relative(actions, d["state"][ep, fast_t])
+        actions = normalize(actions, stats.action_mean, stats.action_std)
         return {
             "slow": slow,
             "fast": fast,

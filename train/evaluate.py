@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from train import policy
-from train.normalization import NormStats, denormalize, normalize
+from train.action_space import decode
+from train.normalization import NormStats, normalize
 from train.wilson import wilson_interval
 
 
@@ -52,7 +53,6 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
     ticks = max(1, horizon // n_exec)
     ratio = ecfg.slow_ratio if (cfg.dual_stream and cfg.uses_gate) else 1
     s_mean, s_std = jnp.asarray(stats.state_mean), jnp.asarray(stats.state_std)
-    a_mean, a_std = jnp.asarray(stats.action_mean), jnp.asarray(stats.action_std)
 
     def slow_inputs(obs):
         return {"images": obs["images"][None], "instruction": obs["instruction"][None]}
@@ -79,7 +79,7 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
             since = jnp.where(refresh, 1, since + 1)
             keep = (jax.random.uniform(k_drop) < keep_prob).astype(jnp.float32)
             actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep), k_fast, cfg)
-            chunk = denormalize(actions[0], a_mean, a_std)  # [H, 14] absolute targets
+            chunk = decode(actions[0], s.obs["state"], stats)  # [H, 14] absolute targets
             gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
             diag = {**diag, "slow_calls": diag["slow_calls"] + refresh}
 

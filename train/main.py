@@ -58,6 +58,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
     g.add_argument("--train-slow", action="store_true", help="fine-tune the slow stream too (default: frozen)")
     g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain)")
+    g.add_argument("--relative-actions", action="store_true",
+                   help="pretrain on pose targets relative to the current state (train.action_space); "
+                        "fine-tuning inherits the choice from its init checkpoint")
     g = p.add_argument_group("evaluation")
     g.add_argument("--models", nargs="+", default=None,
                    help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants; add `pretrain` "
@@ -131,10 +134,12 @@ def stage_pretrain(args, mesh) -> str:
     from train.dataset import DemoDataset
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
-    dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None)
+    dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
+                          relative_chunk=cfg.chunk if args.relative_actions else 0)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
-    print(f"[pretrain] {cfg.name} Ex0 on {len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
+    print(f"[pretrain] {cfg.name} Ex0, {'relative' if args.relative_actions else 'absolute'} actions, on "
+          f"{len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain")
     return out
@@ -145,6 +150,9 @@ def stage_finetune(args, mesh) -> list[str]:
     from train.dataset import DemoDataset
     from train.trainer import load_policy, train_stage
     init = load_policy(args.init or os.path.join(args.run, "pretrain"))
+    if args.relative_actions and not init.stats.relative_actions:
+        raise SystemExit(f"--relative-actions: the init checkpoint {args.init or os.path.join(args.run, 'pretrain')} "
+                         "was trained on absolute actions; fine-tuning keeps its init's action space")
     outs = []
     for variant in args.variant:
         cfg = model_config(args, variant, args.format)

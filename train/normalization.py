@@ -16,23 +16,31 @@ class NormStats(NamedTuple):
     state_std: np.ndarray   # [14]
     action_mean: np.ndarray  # [14]
     action_std: np.ndarray   # [14]
+    relative_actions: bool = False  # the action stats (and the policy's chunks) are `train.action_space` relative
 
     def to_json(self) -> dict:
-        return {k: np.asarray(v, np.float64).tolist() for k, v in self._asdict().items()}
+        out = {k: np.asarray(v, np.float64).tolist() for k, v in self._asdict().items() if k != "relative_actions"}
+        return {**out, "relative_actions": bool(self.relative_actions)}
 
     @classmethod
     def from_json(cls, d: dict) -> "NormStats":
-        return cls(**{k: np.asarray(d[k], np.float32) for k in cls._fields})
+        arrays = {k: np.asarray(d[k], np.float32) for k in cls._fields if k != "relative_actions"}
+        return cls(**arrays, relative_actions=bool(d.get("relative_actions", False)))
 
 
-def compute_stats(state: np.ndarray, action: np.ndarray) -> NormStats:
-    """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only)."""
-    def moments(x):
-        x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
-        return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
+def moments(x) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std floored at STD_FLOOR) over all leading axes of `x [..., D]`, float32."""
+    x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+    return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
+
+
+def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool = False) -> NormStats:
+    """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only).
+
+    With `relative_actions`, `action` holds relative chunk steps (`train.action_space.to_relative`)."""
     sm, ss = moments(state)
     am, ast = moments(action)
-    return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast)
+    return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast, relative_actions=relative_actions)
 
 
 def normalize(x, mean, std):

@@ -38,6 +38,7 @@ def run(model: str, demos: str, frames: int, tasks=None, seed: int = 0, batch: i
 
     from train import policy
     from train.dataset import DemoDataset, to_model_batch
+    from train.action_space import decode
     from train.normalization import denormalize
     from train.trainer import load_policy
 
@@ -54,9 +55,10 @@ def run(model: str, demos: str, frames: int, tasks=None, seed: int = 0, batch: i
         key, k = jax.random.split(key)
         actions, _ = policy.fast_stream(lp.params, cache, m["fast"], k, cfg)
         s = lp.stats
-        preds.append(denormalize(np.asarray(actions[:, 0]), s.action_mean, s.action_std))
-        demo_actions.append(denormalize(b["actions"][:, 0], s.action_mean, s.action_std))
-        states.append(denormalize(b["fast"]["state"], s.state_mean, s.state_std))
+        state = denormalize(b["fast"]["state"], s.state_mean, s.state_std)
+        preds.append(decode(np.asarray(actions[:, :1]), state, s)[:, 0])
+        demo_actions.append(decode(b["actions"][:, :1], state, s)[:, 0])
+        states.append(state)
         contact.append(b["contact"] > 0.5)
     pred, demo, state, contact = (np.concatenate(x)[:frames] for x in (preds, demo_actions, states, contact))
     return {"model": model, "variant": cfg.variant, "config": cfg.name, "frames": int(pred.shape[0]),
