@@ -48,6 +48,10 @@ def test_resume_equals_uninterrupted_and_refuses_mismatch(demos, tmp_path):
     other = policy.make_config("sim_small", "Ex3", **{**TINY, "expert_width": 48})
     with pytest.raises(checkpoint.CheckpointError, match="expert_width"):
         train_stage(b, other, tcfg, ds, mesh, progress=False)
+    # ... and so is resuming it in the other action space (train.action_space)
+    relative = DemoDataset(demos, tactile_format="force6d", relative_chunk=cfg.chunk)
+    with pytest.raises(ValueError, match="absolute actions"):
+        train_stage(b, cfg, tcfg, relative, mesh, progress=False)
     # a corrupt latest checkpoint is refused too
     last = checkpoint.latest(os.path.join(b, "ckpt"))
     with open(os.path.join(last, "arrays.npz"), "r+b") as f:

@@ -87,7 +87,12 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
         checkpoint.check_extra(meta, "train_config", _math_fields(extra["train_config"]), last,
                                got=_math_fields(meta["extra"].get("train_config", {})))
         state, _ = checkpoint.restore(last, state)
-        stats = NormStats.from_json(meta["extra"]["norm_stats"])
+        resumed = NormStats.from_json(meta["extra"]["norm_stats"])
+        if resumed.relative_actions != stats.relative_actions:
+            raise ValueError(f"{last} was trained on {'relative' if resumed.relative_actions else 'absolute'} actions; "
+                             f"this run asks for {'relative' if stats.relative_actions else 'absolute'} ones "
+                             "(use another run folder, or the same action space)")
+        stats = resumed
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump({**extra, "dataset": dataset.root, "devices": mesh.size,
                    "init": None if report is None else {k: len(v) for k, v in report.items()},
