@@ -95,7 +95,7 @@ def variants(device: str, cfg):
     return out
 
 
-def serve_bench_args(overrides: dict, options: dict) -> list[str]:
+def serve_bench_args(overrides: dict, options: dict) -> list[str] | None:
     """The `serve_bench` arguments that run a variant's settings (None when it changes the model's shape)."""
     if set(overrides) - {"unroll_steps", "attention_impl"}:
         return None

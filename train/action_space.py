@@ -14,7 +14,7 @@ import numpy as np
 
 from train.normalization import denormalize
 
-ACTION_DIM = 14
+ACTION_DIM = 14  # = envs_mjx.env.ACTION_DIM (restated: importing envs_mjx would load MuJoCo in training)
 GRIP_DIMS = (6, 13)
 POSE_MASK = np.ones(ACTION_DIM, np.float32)
 POSE_MASK[list(GRIP_DIMS)] = 0.0

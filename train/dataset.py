@@ -80,10 +80,8 @@ class DemoDataset:
         self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
         self.num_episodes, self.horizon = self.data["action"].shape[:2]
         valid = np.arange(self.horizon)[None, :] < self.length[:, None]
-        if relative_chunk:
-            self.stats = compute_stats(self.data["state"][valid], self._relative_chunks(relative_chunk), True)
-        else:
-            self.stats = compute_stats(self.data["state"][valid], self.data["action"][valid])
+        actions = self._relative_chunks(relative_chunk) if relative_chunk else self.data["action"][valid]
+        self.stats = compute_stats(self.data["state"][valid], actions, relative_actions=bool(relative_chunk))
         # task-balanced sampling: pick a task uniformly, then one of its episodes
         tid = self.data["task_id"]
         self._episodes_by_task = [np.flatnonzero(tid == t) for t in np.unique(tid)]

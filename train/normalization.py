@@ -28,16 +28,13 @@ class NormStats(NamedTuple):
         return cls(**arrays, relative_actions=bool(d.get("relative_actions", False)))
 
 
-def moments(x) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, std floored at STD_FLOOR) over all leading axes of `x [..., D]`, float32."""
-    x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
-    return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
-
-
 def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool = False) -> NormStats:
     """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only).
 
     With `relative_actions`, `action` holds relative chunk steps (`train.action_space.to_relative`)."""
+    def moments(x):
+        x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+        return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
     sm, ss = moments(state)
     am, ast = moments(action)
     return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast, relative_actions=relative_actions)
