@@ -4,7 +4,7 @@
 # bench writes its JSON after every task, so $OUT keeps what finished.
 source scripts/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card.txt
-timeout ${BE_T1:-300} python3 -m envs_mjx.bench --task ${BENCH_TASKS1:-stamp unzip_bag} --envs 1 64 1024 4096 --iters 5 \
+[ "${BE_T1:-300}" = 0 ] || timeout ${BE_T1:-300} python3 -m envs_mjx.bench --task ${BENCH_TASKS1:-stamp unzip_bag} --envs 1 64 1024 4096 --iters 5 \
   --json $OUT/bench_gpu.json > $OUT/bench.log 2>&1; grep -v -i warp $OUT/bench.log | tail -14
-timeout ${BE_T2:-240} python3 -m envs_mjx.bench --task ${BENCH_TASKS2:-pick_place wipe_vase unscrew_lid open_drawer} \
+[ "${BE_T2:-240}" = 0 ] || timeout ${BE_T2:-240} python3 -m envs_mjx.bench --task ${BENCH_TASKS2:-pick_place wipe_vase unscrew_lid open_drawer} \
   --envs 1024 --iters 5 --json $OUT/bench_gpu_1024.json > $OUT/bench_1024.log 2>&1; grep -v -i warp $OUT/bench_1024.log | tail -10
