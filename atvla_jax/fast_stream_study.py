@@ -13,7 +13,9 @@ timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_rea
 
 The SlowCache is random with the config's shape (the slow stream is not part of this study). For each
 variant the kernel launches per call are counted from the optimized HLO (fusions, library calls and copies;
-a while body counts once per trip). Prints a table; writes JSON.
+a while body counts once per trip). With `--profile N` each variant's N calls are also traced with
+`jax.profiler` and summarised (`trace_summary`: kernels per call, device busy time, the kinds of kernel).
+Prints a table; writes JSON.
 """
 from __future__ import annotations
 
@@ -125,6 +127,7 @@ def run(args):
     from atvla_jax import config, observations, policy
     from atvla_jax.serve_bench import measure_bandwidth, peak_memory, percentiles, random_obs, time_calls, tree_bytes
     from atvla_jax.slow_cache import SlowCache
+    from atvla_jax.trace_summary import format_summary
 
     device = jax.devices()[0]
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
@@ -172,6 +175,8 @@ def run(args):
                 row["launches_error"] = repr(e)
             sets = [(p, c, f, k) for c, f, k in zip(cs, fast_in, keys)]
             row.update(percentiles(time_calls(compiled, sets, args.warmup, args.iters)))
+            if args.profile:
+                row["profile"] = profile_calls(compiled, sets, args.profile)
         except Exception as e:  # a variant this backend can't build is reported, not fatal
             row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
         rows.append(row)
@@ -180,6 +185,9 @@ def run(args):
         else:
             print(f"  {name:44s} p50 {row['p50_ms']:8.3f} ms  p90 {row['p90_ms']:8.3f}  min {row['min_ms']:8.3f}  "
                   f"launches {row.get('launches', '?')}  compile {row['compile_s']:.1f} s", flush=True)
+            if "profile" in row:
+                print(format_summary(row["profile"]) if "error" not in row["profile"]
+                      else f"  profile error: {row['profile']['error']}", flush=True)
         _write(path, result)  # each finished variant is kept, even if a time box stops the study later
 
     # the bytes floor: every step reads the fast-stream weights and the SlowCache once
@@ -207,6 +215,29 @@ def run(args):
     return result
 
 
+def profile_calls(compiled, sets, calls: int) -> dict:
+    """Trace `calls` calls of `compiled` (rotating over `sets`) and summarise the device kernels; the trace
+    itself is deleted (it can be tens of MB)."""
+    import shutil
+    import tempfile
+
+    import jax
+
+    from atvla_jax.trace_summary import find_trace, summarize
+    log_dir = tempfile.mkdtemp(prefix="fast_stream_trace_")
+    try:
+        with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+            for i in range(calls):
+                jax.block_until_ready(compiled(*sets[i % len(sets)]))
+        summary = summarize(find_trace(log_dir), calls)
+        summary.pop("trace")
+        return summary
+    except Exception as e:  # the profile is extra: a backend without a tracer still gets its timings
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
+    finally:
+        shutil.rmtree(log_dir, ignore_errors=True)
+
+
 def _write(path: str, result: dict):
     with open(path, "w") as fh:
         json.dump(result, fh, indent=1)
@@ -221,6 +252,8 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--iters", type=int, default=100)
     p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="also trace N calls of each variant with jax.profiler and summarise its kernels (0: off)")
     p.add_argument("--xla-flags", default="", help="appended to XLA_FLAGS before the backend starts")
     p.add_argument("--json", default=None)
     run(p.parse_args(argv))
