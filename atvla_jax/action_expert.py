@@ -56,6 +56,18 @@ def layer_caches(cache: SlowCache, cfg: Config, return_weights: bool = False) ->
     return [head_major(cache.keys[i], cache.values[i]) for i in range(n)]
 
 
+def pad_tokens(x: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array | None]:
+    """For `expert_kernels="pallas"` pad the tokens `[B, 1+H, D]` with zeros to a power of 2 (Triton's
+    blocks) and return the self-attention key mask `[B, S]` that hides the pads; else `(x, None)`.
+    Masked keys get exactly zero weight, so the real tokens' outputs are those of the unpadded sequence."""
+    if cfg.expert_kernels != "pallas":
+        return x, None
+    b, s, _ = x.shape
+    padded = max(16, 1 << (s - 1).bit_length())
+    mask = jnp.broadcast_to(jnp.arange(padded) < s, (b, padded))
+    return jnp.pad(x, ((0, 0), (0, padded - s), (0, 0))), mask
+
+
 def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.Array, final_mod: jax.Array,
                   layers_kv: list, mask: jax.Array, cfg: Config, *, return_weights: bool = False):
     """Predict the flow velocity.
@@ -68,14 +80,16 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
     dtype = jnp.dtype(cfg.dtype)
     x = jnp.concatenate([cond.astype(dtype)[:, None, :], dense(params["action_in"], x_t.astype(dtype))], axis=1)
     x = x + params["position"].astype(dtype)  # [B, 1+H, D]
+    x, self_mask = pad_tokens(x, cfg)
     block_mod = block_mod.astype(dtype)
     impl = expert_attention(cfg, return_weights)
     weights = []
     for block, (keys, values) in zip(params["blocks"], layers_kv):
         with jax.named_scope("dit_block"):
-            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, return_weights=True, impl=impl)
+            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, return_weights=True, impl=impl,
+                             self_mask=self_mask)
         weights.append(w)
     shift, scale = final_mod[:, 0].astype(dtype), final_mod[:, 1].astype(dtype)
-    x = layer_norm({}, x[:, 1:]) * (1 + scale[:, None]) + shift[:, None]
+    x = layer_norm({}, x[:, 1: 1 + cfg.chunk]) * (1 + scale[:, None]) + shift[:, None]
     v = dense(params["action_out"], x).astype(jnp.float32)
     return (v, jnp.stack(weights)) if return_weights else v

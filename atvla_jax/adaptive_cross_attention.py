@@ -37,9 +37,13 @@ def cross_attention(params: dict, x: jax.Array, keys: jax.Array, values: jax.Arr
 
     Returns `([B, S, D], weights [B, Hq, S, T])`; weights are None for the fused kernels.
     """
-    q = project_q(params, x)
-    if impl == "einsum":
-        out, weights = attend(q, keys.astype(x.dtype), values.astype(x.dtype), mask)
-    else:
-        out, weights = attend_fused(q, keys, values, mask, impl), None
+    out, weights = attend_cache(project_q(params, x), keys, values, mask, impl)
     return project_out(params, out), weights
+
+
+def attend_cache(q: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array, impl: str):
+    """Queries `q [B, S, Hq, Dh]` against one layer's cache laid out for `impl` (see `cross_attention`)
+    -> (`[B, S, Hq * Dh]`, weights `[B, Hq, S, T]` or None for the fused kernels)."""
+    if impl == "einsum":
+        return attend(q, keys.astype(q.dtype), values.astype(q.dtype), mask)
+    return attend_fused(q, keys, values, mask, impl), None

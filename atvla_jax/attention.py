@@ -65,7 +65,11 @@ def project_q(params: dict, x: jax.Array) -> jax.Array:
 
 def project_qkv(params: dict, x: jax.Array, kv_heads: int):
     """`[B, S, M]` -> q `[B, S, Hq, Dh]`, k and v `[B, S, Hkv, Dh]` from the fused weight."""
-    qkv = jnp.einsum("bsm,mjd->bsjd", x, params["qkv"]["w"].astype(x.dtype))
+    return split_qkv(jnp.einsum("bsm,mjd->bsjd", x, params["qkv"]["w"].astype(x.dtype)), kv_heads)
+
+
+def split_qkv(qkv: jax.Array, kv_heads: int):
+    """Fused heads `[B, S, Hq + 2 Hkv, Dh]` -> q `[B, S, Hq, Dh]`, k and v `[B, S, Hkv, Dh]`."""
     hq = qkv.shape[2] - 2 * kv_heads
     return qkv[:, :, :hq], qkv[:, :, hq: hq + kv_heads], qkv[:, :, hq + kv_heads:]
 
@@ -76,12 +80,16 @@ def project_out(params: dict, o: jax.Array) -> jax.Array:
     return jnp.einsum("bsj,jm->bsm", o, w.reshape(-1, w.shape[-1]).astype(o.dtype))
 
 
-def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None,
-                   impl: str = "einsum"):
-    """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys) -> `[B, S, M]`.
+def attend_tokens(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, impl: str) -> jax.Array:
+    """q `[B, S, Hq, Dh]`, token-major k and v `[B, T, Hkv, Dh]`, mask `[B, T]` or None -> `[B, S, Hq * Dh]`.
 
     impl: "einsum" (`attend`) or a `jax.nn.dot_product_attention` implementation ("xla" | "cudnn").
     """
-    q, k, v = project_qkv(params, x, kv_heads)
-    out = attend(q, *head_major(k, v), mask)[0] if impl == "einsum" else attend_fused(q, k, v, mask, impl)
-    return project_out(params, out)
+    return attend(q, *head_major(k, v), mask)[0] if impl == "einsum" else attend_fused(q, k, v, mask, impl)
+
+
+def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None,
+                   impl: str = "einsum"):
+    """Bidirectional self-attention over `x [B, S, M]` (mask `[B, S]` marks valid keys) -> `[B, S, M]`
+    (impl: see `attend_tokens`)."""
+    return project_out(params, attend_tokens(*project_qkv(params, x, kv_heads), mask, impl))

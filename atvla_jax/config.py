@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
+EXPERT_KERNELS = ("xla", "pallas")
 
 
 class Variant(NamedTuple):
@@ -93,6 +94,8 @@ class Config:
     unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
     attention_impl: str = "einsum"  # the action expert's attention: "einsum" (ours, `attention.attend`; the
     # only one that can return weights) or jax.nn.dot_product_attention with implementation "xla" | "cudnn"
+    expert_kernels: str = "xla"  # the expert's dense sub-layers: "xla" (jnp ops) or "pallas" (`fused_dense`:
+    # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only)
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -111,6 +114,8 @@ class Config:
             raise ValueError(f"train_switch={self.train_switch!r}: expected 'label' or 'gate'")
         if self.attention_impl not in ATTENTION_IMPLS:
             raise ValueError(f"attention_impl={self.attention_impl!r}: expected one of {ATTENTION_IMPLS}")
+        if self.expert_kernels not in EXPERT_KERNELS:
+            raise ValueError(f"expert_kernels={self.expert_kernels!r}: expected one of {EXPERT_KERNELS}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps={self.flow_steps} must be >= 1")
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from atvla_jax import config, policy
+from atvla_jax.action_expert import action_expert, layer_caches, time_conditioning
 from atvla_jax.config import VARIANTS
 from atvla_jax.fast_stream import fast_tokens, query_switch
 from atvla_jax.observations import ObservationError
@@ -235,3 +236,33 @@ def test_fused_attention_kernel_gives_the_same_actions_as_ours(gated):
     np.testing.assert_array_equal(p, q)
     with pytest.raises(ValueError, match="attention_impl"):
         config.get("sim_small", attention_impl="flash")
+
+
+@pytest.mark.parametrize("attention", ["einsum", "xla"])
+def test_pallas_expert_kernels_give_the_same_actions(gated, attention):
+    """expert_kernels="pallas" (`fused_dense`, run by Pallas' interpreter on CPU; tokens padded to a power
+    of 2 and the pads masked) == the jnp expert, with either attention."""
+    cfg, params = gated
+    obs, key = make_obs(23, cfg), jax.random.key(24)
+    cache = policy.slow_stream(params, obs, cfg)
+    a, p = policy.fast_stream(params, cache, obs, key, cfg)
+    fused = dataclasses.replace(cfg, expert_kernels="pallas", attention_impl=attention)
+    b, q = policy.fast_stream(params, cache, obs, key, fused)
+    assert a.shape == b.shape
+    assert float(jnp.max(jnp.abs(a - b))) <= 1e-4 * max(1.0, float(jnp.max(jnp.abs(a))))
+    np.testing.assert_array_equal(p, q)
+
+
+def test_pallas_expert_kernels_refuse_per_sample_flow_times(gated):
+    """Training's per-sample flow times need the jnp expert: a clear error, not a wrong broadcast."""
+    cfg, params = gated
+    fused = dataclasses.replace(cfg, expert_kernels="pallas")
+    obs = make_obs(25, cfg)
+    cache = policy.slow_stream(params, obs, cfg)
+    block_mod, final_mod = time_conditioning(params["expert"], jnp.array([0.1, 0.5, 0.9]), cfg)
+    x_t = jnp.zeros((3, cfg.chunk, cfg.action_dim))
+    cond = jnp.zeros((3, cfg.expert_width))
+    with pytest.raises(ValueError, match="one flow time"):
+        action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, fused), cache.mask, fused)
+    with pytest.raises(ValueError, match="expert_kernels"):
+        config.get("sim_small", expert_kernels="triton")

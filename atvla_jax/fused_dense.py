@@ -1,0 +1,132 @@
+"""Pallas kernels for the action expert's dense layers at serving batch: each sub-layer in one launch.
+
+At batch 1 the fast stream's DiT blocks run ~50 small XLA kernels each (the GPU is launch-bound, not
+bandwidth-bound: docs/performance.md). These two kernels fold the adaLN pieces into the matmuls:
+
+- `modulated_dense`: `act(LN(x) * (1 + scale) + shift) @ w + b)` -- LayerNorm statistics, modulation,
+  matmul, bias and optional tanh-GELU in one kernel (the q/k/v, cross-attention query and first MLP layer);
+- `residual_dense`: `res + gate * (y @ w + b)` -- matmul, bias and the gated residual (the attention
+  outputs and the second MLP layer).
+
+Grid: (batch, N / block_n); program (b, j) owns one sample's S rows and `block_n` output columns and
+walks K in `block_k` chunks (f32 accumulation); blocks larger than their dim shrink to it. Triton wants power-of-2 blocks, so S (rows per sample),
+block_n and block_k must be powers of 2 >= 16 and divide their dims. `shift`, `scale` and `gate` are
+vectors shared by the batch (one flow time per Euler step, as in the fast stream). On CPU the kernels
+run in Pallas' interpreter (for the equivalence tests); on GPU they compile through Triton.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+LN_EPS = 1e-6  # layers.layer_norm's
+
+
+def _check(name: str, value: int, dim: int, what: str):
+    if value < 16 or value & (value - 1) or dim % value:
+        raise ValueError(f"{name}={value} must be a power of 2 >= 16 dividing {what}={dim}")
+
+
+def _blocks(s: int, k: int, n: int, block_n: int, block_k: int) -> tuple[int, int]:
+    """The block sizes to run (shrunk to their dims), checked against Triton's power-of-2 rule."""
+    block_n, block_k = min(block_n, n), min(block_k, k)
+    _check("rows per sample S", s, s, "S")
+    _check("block_n", block_n, n, "N")
+    _check("block_k", block_k, k, "K")
+    return block_n, block_k
+
+
+def _interpret() -> bool:
+    return jax.default_backend() != "gpu"
+
+
+def _modulated_kernel(x_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, block_k: int, activation: str | None):
+    s, k = x_ref.shape
+    n_chunks = k // block_k
+
+    def chunk(i):
+        return pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
+
+    def stats(i, acc):
+        xc = x_ref[:, chunk(i)].astype(jnp.float32)
+        return acc[0] + xc.sum(-1, keepdims=True), acc[1] + (xc * xc).sum(-1, keepdims=True)
+
+    zero = jnp.zeros((s, 1), jnp.float32)
+    total, total_sq = jax.lax.fori_loop(0, n_chunks, stats, (zero, zero))
+    mean = total / k
+    rstd = jax.lax.rsqrt(jnp.maximum(total_sq / k - mean * mean, 0.0) + LN_EPS)
+
+    def matmul(i, acc):
+        xc = (x_ref[:, chunk(i)].astype(jnp.float32) - mean) * rstd
+        xc = xc * (1.0 + scale_ref[chunk(i)].astype(jnp.float32)) + shift_ref[chunk(i)].astype(jnp.float32)
+        return acc + jnp.dot(xc.astype(w_ref.dtype), w_ref[chunk(i), :], preferred_element_type=jnp.float32)
+
+    y = jax.lax.fori_loop(0, n_chunks, matmul, jnp.zeros(o_ref.shape, jnp.float32))
+    y = y + b_ref[...].astype(jnp.float32)
+    if activation == "gelu":
+        y = jax.nn.gelu(y, approximate=True)
+    o_ref[...] = y.astype(o_ref.dtype)
+
+
+def _residual_kernel(res_ref, y_ref, gate_ref, w_ref, b_ref, o_ref, *, block_k: int):
+    k = y_ref.shape[1]
+
+    def matmul(i, acc):
+        c = pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
+        return acc + jnp.dot(y_ref[:, c].astype(w_ref.dtype), w_ref[c, :], preferred_element_type=jnp.float32)
+
+    out = jax.lax.fori_loop(0, k // block_k, matmul, jnp.zeros(o_ref.shape, jnp.float32))
+    out = res_ref[...].astype(jnp.float32) + gate_ref[...].astype(jnp.float32) * (out + b_ref[...].astype(jnp.float32))
+    o_ref[...] = out.astype(o_ref.dtype)
+
+
+def _specs(b: int, s: int, k: int, n: int, block_n: int):
+    rows = pl.BlockSpec((None, s, k), lambda i, j: (i, 0, 0))  # one sample's rows, all of K
+    vec_k = pl.BlockSpec((k,), lambda i, j: (0,))
+    weight = pl.BlockSpec((k, block_n), lambda i, j: (0, j))
+    vec_n = pl.BlockSpec((block_n,), lambda i, j: (j,))
+    out = pl.BlockSpec((None, s, block_n), lambda i, j: (i, 0, j))
+    return rows, vec_k, weight, vec_n, out
+
+
+@functools.partial(jax.jit, static_argnames=("activation", "block_n", "block_k"))
+def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Array, b: jax.Array | None = None,
+                    activation: str | None = None, *, block_n: int = 32, block_k: int = 128) -> jax.Array:
+    """`act((LN(x) * (1 + scale) + shift) @ w + b)`: x `[B, S, K]`, shift and scale `[K]`, w `[K, N]`,
+    b `[N]` or None, activation None | "gelu" -> `[B, S, N]` in x's dtype (LN without affine, eps 1e-6)."""
+    bsz, s, k = x.shape
+    n = w.shape[1]
+    if w.shape[0] != k or shift.shape != (k,) or scale.shape != (k,):
+        raise ValueError(f"modulated_dense: x {x.shape}, shift {shift.shape}, scale {scale.shape}, w {w.shape}")
+    if activation not in (None, "gelu"):
+        raise ValueError(f"activation={activation!r}: expected None or 'gelu'")
+    block_n, block_k = _blocks(s, k, n, block_n, block_k)
+    b = jnp.zeros((n,), x.dtype) if b is None else b
+    rows, vec_k, weight, vec_n, out = _specs(bsz, s, k, n, block_n)
+    return pl.pallas_call(
+        functools.partial(_modulated_kernel, block_k=block_k, activation=activation),
+        out_shape=jax.ShapeDtypeStruct((bsz, s, n), x.dtype), grid=(bsz, n // block_n),
+        in_specs=[rows, vec_k, vec_k, weight, vec_n], out_specs=out, interpret=_interpret(),
+        name="modulated_dense")(x, shift, scale, w, b)
+
+
+@functools.partial(jax.jit, static_argnames=("block_n", "block_k"))
+def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, b: jax.Array | None = None,
+                   *, block_n: int = 32, block_k: int = 128) -> jax.Array:
+    """`res + gate * (y @ w + b)`: res `[B, S, N]`, y `[B, S, K]`, gate `[N]`, w `[K, N]`, b `[N]` or None
+    -> `[B, S, N]` in res's dtype."""
+    bsz, s, k = y.shape
+    n = w.shape[1]
+    if w.shape[0] != k or res.shape != (bsz, s, n) or gate.shape != (n,):
+        raise ValueError(f"residual_dense: res {res.shape}, y {y.shape}, gate {gate.shape}, w {w.shape}")
+    block_n, block_k = _blocks(s, k, n, block_n, block_k)
+    b = jnp.zeros((n,), res.dtype) if b is None else b
+    rows, _, weight, vec_n, out = _specs(bsz, s, k, n, block_n)
+    return pl.pallas_call(
+        functools.partial(_residual_kernel, block_k=block_k),
+        out_shape=jax.ShapeDtypeStruct((bsz, s, n), res.dtype), grid=(bsz, n // block_n),
+        in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=_interpret(),
+        name="residual_dense")(res, y, gate, w, b)
