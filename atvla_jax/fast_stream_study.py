@@ -7,6 +7,7 @@ timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_rea
 
 - the Euler loop as `fori_loop` or unrolled (`unroll_steps`);
 - the expert's attention as our einsum kernel or one fused `jax.nn.dot_product_attention` ("cudnn" on GPU);
+- on GPU, the expert's dense sub-layers as the fused Pallas kernels of `fused_dense` (`expert_kernels`);
 - XLA:GPU command buffers (CUDA graphs) also over while loops and conditionals, and for graphs of any size;
   with them, GEMMs by cuBLAS instead of XLA's Triton emitter (M = 1 + H rows is a skinny GEMM);
 - 1 flow step and half the expert layers, so the per-step and per-layer costs can be read off.
@@ -81,13 +82,17 @@ def variants(device: str, cfg):
            ("unrolled Euler steps", {"unroll_steps": True}, {})]
     if device == "gpu":
         graphs = {"xla_gpu_enable_command_buffer": COMMAND_BUFFER_ALL, "xla_gpu_graph_min_graph_size": 1}
+        pallas = {"unroll_steps": True, "expert_kernels": "pallas"}
         out += [
             ("fori_loop + CUDA graphs incl. while", {}, graphs),
             ("unrolled + CUDA graphs", {"unroll_steps": True}, graphs),
+            ("unrolled + Pallas fused dense", pallas, {}),
+            ("unrolled + Pallas fused dense + CUDA graphs", pallas, graphs),
             ("unrolled + CUDA graphs, cuBLAS GEMMs", {"unroll_steps": True},
              {**graphs, "xla_gpu_enable_triton_gemm": False}),
             ("unrolled + cuDNN fused attention", {"unroll_steps": True, "attention_impl": "cudnn"}, {}),
             ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "attention_impl": "cudnn"}, graphs),
+            ("unrolled + Pallas + cuDNN + CUDA graphs", {**pallas, "attention_impl": "cudnn"}, graphs),
         ]
     else:
         out.append(("unrolled + XLA fused attention", {"unroll_steps": True, "attention_impl": "xla"}, {}))
@@ -99,11 +104,13 @@ def variants(device: str, cfg):
 
 def serve_bench_args(overrides: dict, options: dict) -> list[str] | None:
     """The `serve_bench` arguments that run a variant's settings (None when it changes the model's shape)."""
-    if set(overrides) - {"unroll_steps", "attention_impl"}:
+    if set(overrides) - {"unroll_steps", "attention_impl", "expert_kernels"}:
         return None
     out = ["--unroll-steps"] if overrides.get("unroll_steps") else []
     if "attention_impl" in overrides:
         out += ["--attention-impl", overrides["attention_impl"]]
+    if "expert_kernels" in overrides:
+        out += ["--expert-kernels", overrides["expert_kernels"]]
     if options:
         flag = lambda v: str(v).lower() if isinstance(v, bool) else v  # noqa: E731  (XLA_FLAGS spells true/false)
         out += ["--xla-flags", " ".join(f"--{k}={flag(v)}" for k, v in options.items())]

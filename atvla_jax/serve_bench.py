@@ -2,7 +2,7 @@
 
     python -m atvla_jax.serve_bench [--config sim_small|sim|go1] [--device cpu|gpu] [--dtype bf16|f32]
                                     [--steps N] [--batch B] [--iters N] [--json PATH] [--xla-flags "..."]
-                                    [--unroll-steps] [--attention-impl einsum|xla|cudnn]
+                                    [--unroll-steps] [--attention-impl einsum|xla|cudnn] [--expert-kernels xla|pallas]
 
 Latency: p50/p90/p99 over `--iters` (>= 100) calls after warm-up, each timed with `block_until_ready`;
 fresh inputs per call (keys and states rotate through pre-placed device arrays, so nothing is copied
@@ -22,7 +22,7 @@ import resource
 import sys
 import time
 
-from atvla_jax.config import ATTENTION_IMPLS
+from atvla_jax.config import ATTENTION_IMPLS, EXPERT_KERNELS
 
 
 def parse_args(argv=None):
@@ -40,6 +40,9 @@ def parse_args(argv=None):
     p.add_argument("--unroll-steps", action="store_true", help="straight-line Euler steps instead of fori_loop")
     p.add_argument("--attention-impl", default="einsum", choices=ATTENTION_IMPLS,
                    help="the action expert's attention kernel (cudnn: GPU only)")
+    p.add_argument("--expert-kernels", default="xla", choices=EXPERT_KERNELS,
+                   help="the action expert's dense sub-layers: jnp ops or the fused Pallas kernels (GPU; on CPU "
+                        "Pallas' interpreter runs them, for checking only)")
     return p.parse_args(argv)
 
 
@@ -158,7 +161,7 @@ def run(args):
     device = jax.devices()[0]
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
     overrides = {"variant": args.variant, "dtype": dtype, "unroll_steps": args.unroll_steps,
-                 "attention_impl": args.attention_impl}
+                 "attention_impl": args.attention_impl, "expert_kernels": args.expert_kernels}
     if args.steps is not None:
         overrides["flow_steps"] = args.steps
     cfg = config.get(args.config, **overrides)
@@ -218,7 +221,8 @@ def run(args):
         "fast": cfg.flow_steps * (tree_bytes(fast_params) + cache_bytes),
     }
     bytes_read["fused"] = bytes_read["slow"] + bytes_read["fast"]
-    unrolled = dataclasses.replace(cfg, unroll_steps=True)  # straight-line code: XLA counts every step
+    # straight-line code, so XLA counts every step; jnp kernels, whose FLOPs XLA can count (not Pallas')
+    unrolled = dataclasses.replace(cfg, unroll_steps=True, expert_kernels="xla")
     flops = {
         "slow": program_flops(policy.slow_stream_jit, params, slow_in[0], cfg=scfg),
         "fast": program_flops(policy.fast_stream_jit, params, caches[0], fast_in[0], keys[0], cfg=unrolled),
@@ -234,7 +238,7 @@ def run(args):
         "n_devices": jax.device_count(), "host": platform.node(), "cpu_count": os.cpu_count(),
         "load_average_1_5_15": list(os.getloadavg()),
         "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
-        "unroll_steps": cfg.unroll_steps, "xla_flags": os.environ.get("XLA_FLAGS", ""), "iters": args.iters,
+        "unroll_steps": cfg.unroll_steps, "expert_kernels": cfg.expert_kernels, "xla_flags": os.environ.get("XLA_FLAGS", ""), "iters": args.iters,
         "param_counts": counts, "init_s": init_s, "compile_s": compile_s, "latency": latency,
         "peak_memory": memory, "measured": {"read_bandwidth_GBps": bandwidth / 1e9, "matmul_TFLOPs": matmul_rate / 1e12},
         "slow_cache_bytes": cache_bytes, "floors": floors, "config_fields": dataclasses.asdict(cfg),

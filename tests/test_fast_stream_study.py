@@ -35,8 +35,10 @@ def test_best_variant_becomes_serve_bench_arguments_that_parse():
     # the shape-changing variants (1 flow step, half the layers) are fastest here but cannot be served as go1
     assert rows[-1]["serve_bench_args"] is None and rows[-2]["serve_bench_args"] is None
     best = best_serve_bench_args({"rows": rows})
-    assert best[:3] == ["--unroll-steps", "--attention-impl", "cudnn"]
-    assert best[3] == "--xla-flags" and "--xla_gpu_enable_command_buffer=" in best[4]
+    assert rows[-3]["variant"] == "unrolled + Pallas + cuDNN + CUDA graphs"  # the fastest same-shape row here
+    assert best[:5] == ["--unroll-steps", "--attention-impl", "cudnn", "--expert-kernels", "pallas"]
+    assert best[5] == "--xla-flags" and "--xla_gpu_enable_command_buffer=" in best[6]
     assert best_serve_bench_args({"rows": [{"variant": "x", "error": "boom", "serve_bench_args": []}]}) == []
     args = parse_args(["--config", "go1", *best])  # serve_bench reads them back as the same settings
-    assert args.unroll_steps and args.attention_impl == "cudnn" and args.xla_flags == best[4]
+    assert args.unroll_steps and args.attention_impl == "cudnn" and args.expert_kernels == "pallas"
+    assert args.xla_flags == best[6]
