@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from atvla_jax.attention import head_major
 from atvla_jax.config import Config
 from atvla_jax.dit_block import N_MODULATIONS, dit_block, init_dit_block
+from atvla_jax.fused_attention import key_bias, pad_keys, padded_length
 from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
 from atvla_jax.slow_cache import SlowCache
 
@@ -46,21 +47,26 @@ def expert_attention(cfg: Config, return_weights: bool = False) -> str:
 def layer_caches(cache: SlowCache, cfg: Config, return_weights: bool = False) -> list[tuple[jax.Array, jax.Array]]:
     """Split the cache into per-layer (keys, values) laid out for the attention `action_expert` will run
     (`expert_attention`): "einsum" head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the fused
-    kernels token-major `[B, T, Hkv, Dh]`.
+    kernels token-major `[B, T, Hkv, Dh]` ("pallas": T padded, `fused_attention.padded_length`).
 
     Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache.
     """
     n = cache.keys.shape[0]
-    if expert_attention(cfg, return_weights) != "einsum":
+    impl = expert_attention(cfg, return_weights)
+    if impl == "pallas":  # token-major, T padded to the kernel's key blocks (masked by `key_bias`)
+        t = padded_length(cache.keys.shape[2])
+        return [(pad_keys(cache.keys[i], t), pad_keys(cache.values[i], t)) for i in range(n)]
+    if impl != "einsum":
         return [(cache.keys[i], cache.values[i]) for i in range(n)]
     return [head_major(cache.keys[i], cache.values[i]) for i in range(n)]
 
 
 def pad_tokens(x: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array | None]:
-    """For `expert_kernels="pallas"` pad the tokens `[B, 1+H, D]` with zeros to a power of 2 (Triton's
-    blocks) and return the self-attention key mask `[B, S]` that hides the pads; else `(x, None)`.
-    Masked keys get exactly zero weight, so the real tokens' outputs are those of the unpadded sequence."""
-    if cfg.expert_kernels != "pallas":
+    """For the Pallas kernels (`expert_kernels` or `attention_impl` "pallas") pad the tokens `[B, 1+H, D]`
+    with zeros to a power of 2 (Triton's blocks) and return the self-attention key mask `[B, S]` that hides
+    the pads; else `(x, None)`. Masked keys get exactly zero weight, so the real tokens' outputs are those
+    of the unpadded sequence."""
+    if "pallas" not in (cfg.expert_kernels, cfg.attention_impl):
         return x, None
     b, s, _ = x.shape
     padded = max(16, 1 << (s - 1).bit_length())
@@ -83,6 +89,8 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
     x, self_mask = pad_tokens(x, cfg)
     block_mod = block_mod.astype(dtype)
     impl = expert_attention(cfg, return_weights)
+    if impl == "pallas":  # masks as the kernel's additive key biases, once per step (not per layer)
+        mask, self_mask = key_bias(mask, padded_length(mask.shape[1])), key_bias(self_mask)
     weights = []
     for block, (keys, values) in zip(params["blocks"], layers_kv):
         with jax.named_scope("dit_block"):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from atvla_jax.fused_attention import fused_attention
 from atvla_jax.layers import init_dense, normal
 
 NEG_INF = -1e30
@@ -83,9 +84,14 @@ def project_out(params: dict, o: jax.Array) -> jax.Array:
 def attend_tokens(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, impl: str) -> jax.Array:
     """q `[B, S, Hq, Dh]`, token-major k and v `[B, T, Hkv, Dh]`, mask `[B, T]` or None -> `[B, S, Hq * Dh]`.
 
-    impl: "einsum" (`attend`) or a `jax.nn.dot_product_attention` implementation ("xla" | "cudnn").
+    impl: "einsum" (`attend`), a `jax.nn.dot_product_attention` implementation ("xla" | "cudnn"), or
+    "pallas" (`fused_attention`; `mask` is then its additive key bias, `fused_attention.key_bias`).
     """
-    return attend(q, *head_major(k, v), mask)[0] if impl == "einsum" else attend_fused(q, k, v, mask, impl)
+    if impl == "einsum":
+        return attend(q, *head_major(k, v), mask)[0]
+    if impl == "pallas":
+        return fused_attention(q, k, v, mask)
+    return attend_fused(q, k, v, mask, impl)
 
 
 def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None,

@@ -11,7 +11,7 @@ import dataclasses
 from typing import NamedTuple
 
 TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
-ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "pallas")
 EXPERT_KERNELS = ("xla", "pallas")
 
 
@@ -93,7 +93,8 @@ class Config:
     adaln_zero: bool = True  # zero-init the adaLN gates (DiT adaLN-Zero); tests turn it off for random nets
     unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
     attention_impl: str = "einsum"  # the action expert's attention: "einsum" (ours, `attention.attend`; the
-    # only one that can return weights) or jax.nn.dot_product_attention with implementation "xla" | "cudnn"
+    # only one that can return weights), jax.nn.dot_product_attention with implementation "xla" | "cudnn", or
+    # "pallas" (`fused_attention`: one kernel per attention, online softmax; serving)
     expert_kernels: str = "xla"  # the expert's dense sub-layers: "xla" (jnp ops) or "pallas" (`fused_dense`:
     # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only)
 

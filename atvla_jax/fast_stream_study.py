@@ -7,7 +7,8 @@ timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_rea
 
 - the Euler loop as `fori_loop` or unrolled (`unroll_steps`);
 - the expert's attention as our einsum kernel or one fused `jax.nn.dot_product_attention` ("cudnn" on GPU);
-- on GPU, the expert's dense sub-layers as the fused Pallas kernels of `fused_dense` (`expert_kernels`);
+- on GPU, the expert's dense sub-layers as the fused Pallas kernels of `fused_dense` (`expert_kernels`)
+  and its attention as the Pallas kernel of `fused_attention` (`attention_impl="pallas"`);
 - XLA:GPU command buffers (CUDA graphs) also over while loops and conditionals, and for graphs of any size;
   with them, GEMMs by cuBLAS instead of XLA's Triton emitter (M = 1 + H rows is a skinny GEMM);
 - 1 flow step and half the expert layers, so the per-step and per-layer costs can be read off.
@@ -83,16 +84,18 @@ def variants(device: str, cfg):
     if device == "gpu":
         graphs = {"xla_gpu_enable_command_buffer": COMMAND_BUFFER_ALL, "xla_gpu_graph_min_graph_size": 1}
         pallas = {"unroll_steps": True, "expert_kernels": "pallas"}
+        all_pallas = {**pallas, "attention_impl": "pallas"}
         out += [
             ("fori_loop + CUDA graphs incl. while", {}, graphs),
             ("unrolled + CUDA graphs", {"unroll_steps": True}, graphs),
-            ("unrolled + Pallas fused dense", pallas, {}),
-            ("unrolled + Pallas fused dense + CUDA graphs", pallas, graphs),
+            ("unrolled + Pallas dense + Pallas attention", all_pallas, {}),
+            ("unrolled + Pallas dense + Pallas attn + graphs", all_pallas, graphs),
+            ("unrolled + Pallas dense", pallas, {}),
             ("unrolled + CUDA graphs, cuBLAS GEMMs", {"unroll_steps": True},
              {**graphs, "xla_gpu_enable_triton_gemm": False}),
             ("unrolled + cuDNN fused attention", {"unroll_steps": True, "attention_impl": "cudnn"}, {}),
             ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "attention_impl": "cudnn"}, graphs),
-            ("unrolled + Pallas + cuDNN + CUDA graphs", {**pallas, "attention_impl": "cudnn"}, graphs),
+            ("unrolled + Pallas dense + cuDNN + graphs", {**pallas, "attention_impl": "cudnn"}, graphs),
         ]
     else:
         out.append(("unrolled + XLA fused attention", {"unroll_steps": True, "attention_impl": "xla"}, {}))

@@ -21,11 +21,13 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
 
 LN_EPS = 1e-6  # layers.layer_norm's
 
 
-def _check(name: str, value: int, dim: int, what: str):
+def check_block(name: str, value: int, dim: int, what: str):
+    """Triton's rule for a block: a power of 2, >= 16 (its dot's minimum), dividing its dim."""
     if value < 16 or value & (value - 1) or dim % value:
         raise ValueError(f"{name}={value} must be a power of 2 >= 16 dividing {what}={dim}")
 
@@ -33,13 +35,14 @@ def _check(name: str, value: int, dim: int, what: str):
 def _blocks(s: int, k: int, n: int, block_n: int, block_k: int) -> tuple[int, int]:
     """The block sizes to run (shrunk to their dims), checked against Triton's power-of-2 rule."""
     block_n, block_k = min(block_n, n), min(block_k, k)
-    _check("rows per sample S", s, s, "S")
-    _check("block_n", block_n, n, "N")
-    _check("block_k", block_k, k, "K")
+    check_block("rows per sample S", s, s, "S")
+    check_block("block_n", block_n, n, "N")
+    check_block("block_k", block_k, k, "K")
     return block_n, block_k
 
 
-def _interpret() -> bool:
+def interpret_mode() -> bool:
+    """Pallas kernels compile through Triton on GPU and run in Pallas' interpreter elsewhere."""
     return jax.default_backend() != "gpu"
 
 
@@ -62,7 +65,7 @@ def _modulated_kernel(x_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, block
     def matmul(i, acc):
         xc = (x_ref[:, chunk(i)].astype(jnp.float32) - mean) * rstd
         xc = xc * (1.0 + scale_ref[chunk(i)].astype(jnp.float32)) + shift_ref[chunk(i)].astype(jnp.float32)
-        return acc + jnp.dot(xc.astype(w_ref.dtype), w_ref[chunk(i), :], preferred_element_type=jnp.float32)
+        return acc + plgpu.dot(xc.astype(w_ref.dtype), w_ref[chunk(i), :])
 
     y = jax.lax.fori_loop(0, n_chunks, matmul, jnp.zeros(o_ref.shape, jnp.float32))
     y = y + b_ref[...].astype(jnp.float32)
@@ -76,7 +79,7 @@ def _residual_kernel(res_ref, y_ref, gate_ref, w_ref, b_ref, o_ref, *, block_k: 
 
     def matmul(i, acc):
         c = pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
-        return acc + jnp.dot(y_ref[:, c].astype(w_ref.dtype), w_ref[c, :], preferred_element_type=jnp.float32)
+        return acc + plgpu.dot(y_ref[:, c].astype(w_ref.dtype), w_ref[c, :])
 
     out = jax.lax.fori_loop(0, k // block_k, matmul, jnp.zeros(o_ref.shape, jnp.float32))
     out = res_ref[...].astype(jnp.float32) + gate_ref[...].astype(jnp.float32) * (out + b_ref[...].astype(jnp.float32))
@@ -109,7 +112,7 @@ def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Arr
     return pl.pallas_call(
         functools.partial(_modulated_kernel, block_k=block_k, activation=activation),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), x.dtype), grid=(bsz, n // block_n),
-        in_specs=[rows, vec_k, vec_k, weight, vec_n], out_specs=out, interpret=_interpret(),
+        in_specs=[rows, vec_k, vec_k, weight, vec_n], out_specs=out, interpret=interpret_mode(),
         name="modulated_dense")(x, shift, scale, w, b)
 
 
@@ -128,5 +131,5 @@ def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, 
     return pl.pallas_call(
         functools.partial(_residual_kernel, block_k=block_k),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), res.dtype), grid=(bsz, n // block_n),
-        in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=_interpret(),
+        in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=interpret_mode(),
         name="residual_dense")(res, y, gate, w, b)

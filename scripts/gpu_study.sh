@@ -5,7 +5,7 @@
 #  envs on BENCH_TASKS (issue 2);  3. serve_bench go1 with the fastest study variant's settings (floors, peak memory).
 source scripts/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card.txt
-[ "${FS_T:-240}" = 0 ] || timeout ${FS_T:-240} python3 -m atvla_jax.fast_stream_study --config go1 --device gpu --dtype bf16 --iters 100 --profile ${FS_PROFILE:-10} \
+[ "${FS_T:-300}" = 0 ] || timeout ${FS_T:-300} python3 -m atvla_jax.fast_stream_study --config go1 --device gpu --dtype bf16 --iters 100 --profile ${FS_PROFILE:-10} \
   --json $OUT/fast_stream_study_go1.json 2>&1 | grep -v warp > $OUT/fast_stream_study.log; tail -12 $OUT/fast_stream_study.log
 [ "${SC_T:-100}" = 0 ] || timeout ${SC_T:-100} python3 -m train.scaling --devices 1 --global-batch 128 --per-device-batch 128 \
   --steps 50 --config sim --json $OUT/scaling_1gpu.json 2>&1 | grep -v -i warp > $OUT/scaling.log; tail -6 $OUT/scaling.log

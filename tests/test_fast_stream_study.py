@@ -35,7 +35,7 @@ def test_best_variant_becomes_serve_bench_arguments_that_parse():
     # the shape-changing variants (1 flow step, half the layers) are fastest here but cannot be served as go1
     assert rows[-1]["serve_bench_args"] is None and rows[-2]["serve_bench_args"] is None
     best = best_serve_bench_args({"rows": rows})
-    assert rows[-3]["variant"] == "unrolled + Pallas + cuDNN + CUDA graphs"  # the fastest same-shape row here
+    assert rows[-3]["variant"] == "unrolled + Pallas dense + cuDNN + graphs"  # the fastest same-shape row here
     assert best[:5] == ["--unroll-steps", "--attention-impl", "cudnn", "--expert-kernels", "pallas"]
     assert best[5] == "--xla-flags" and "--xla_gpu_enable_command_buffer=" in best[6]
     assert best_serve_bench_args({"rows": [{"variant": "x", "error": "boom", "serve_bench_args": []}]}) == []

@@ -238,15 +238,16 @@ def test_fused_attention_kernel_gives_the_same_actions_as_ours(gated):
         config.get("sim_small", attention_impl="flash")
 
 
-@pytest.mark.parametrize("attention", ["einsum", "xla"])
-def test_pallas_expert_kernels_give_the_same_actions(gated, attention):
-    """expert_kernels="pallas" (`fused_dense`, run by Pallas' interpreter on CPU; tokens padded to a power
-    of 2 and the pads masked) == the jnp expert, with either attention."""
+@pytest.mark.parametrize("kernels,attention", [("pallas", "einsum"), ("pallas", "xla"), ("pallas", "pallas"),
+                                               ("xla", "pallas")])
+def test_pallas_kernels_give_the_same_actions(gated, kernels, attention):
+    """The Pallas kernels (`fused_dense`, `fused_attention`; Pallas' interpreter on CPU; tokens padded to a
+    power of 2, the cache's keys to the kernel's blocks, the pads masked) == the jnp expert."""
     cfg, params = gated
     obs, key = make_obs(23, cfg), jax.random.key(24)
     cache = policy.slow_stream(params, obs, cfg)
     a, p = policy.fast_stream(params, cache, obs, key, cfg)
-    fused = dataclasses.replace(cfg, expert_kernels="pallas", attention_impl=attention)
+    fused = dataclasses.replace(cfg, expert_kernels=kernels, attention_impl=attention)
     b, q = policy.fast_stream(params, cache, obs, key, fused)
     assert a.shape == b.shape
     assert float(jnp.max(jnp.abs(a - b))) <= 1e-4 * max(1.0, float(jnp.max(jnp.abs(a))))

@@ -1,0 +1,58 @@
+"""The Pallas kernels (Pallas' interpreter on CPU) against their jnp definitions, and their shape rules."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from atvla_jax.attention import attend, head_major
+from atvla_jax.fused_attention import fused_attention, key_bias, pad_keys, padded_length
+from atvla_jax.fused_dense import modulated_dense, residual_dense
+from atvla_jax.layers import layer_norm
+
+RNG = np.random.default_rng(0)
+
+
+def _normal(*shape, scale=1.0):
+    return jnp.asarray(RNG.standard_normal(shape) * scale, jnp.float32)
+
+
+@pytest.mark.parametrize("activation", [None, "gelu"])
+def test_modulated_dense_is_layer_norm_modulate_matmul(activation):
+    x = _normal(2, 16, 256, scale=3.0) + 1.0
+    shift, scale, w, b = _normal(256), _normal(256), _normal(256, 64, scale=1 / 16), _normal(64)
+    y = modulated_dense(x, shift, scale, w, b, activation, block_n=16, block_k=64)
+    ref = (layer_norm({}, x) * (1 + scale) + shift) @ w + b
+    ref = jax.nn.gelu(ref, approximate=True) if activation else ref
+    np.testing.assert_allclose(y, ref, atol=2e-5, rtol=1e-5)
+
+
+def test_residual_dense_is_gated_residual():
+    res, y, gate, w = _normal(3, 32, 64), _normal(3, 32, 128), _normal(64), _normal(128, 64, scale=0.1)
+    np.testing.assert_allclose(residual_dense(res, y, gate, w), res + gate * (y @ w), atol=2e-5, rtol=1e-5)
+
+
+def test_fused_attention_matches_attend_with_grouped_heads_and_a_ragged_mask():
+    q, k, v = _normal(2, 32, 4, 64), _normal(2, 100, 2, 64), _normal(2, 100, 2, 64)
+    mask = jnp.asarray(RNG.random((2, 100)) < 0.6).at[:, 0].set(True)
+    t = padded_length(100)
+    assert t % 64 == 0 and t >= 100
+    out = fused_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(mask, t))
+    np.testing.assert_allclose(out, attend(q, *head_major(k, v), mask)[0], atol=2e-6)
+    assert padded_length(17) == 32 and padded_length(32) == 32
+
+
+def test_shape_rules_give_clear_errors():
+    x, v = _normal(1, 17, 64), _normal(64)
+    with pytest.raises(ValueError, match="power of 2"):
+        modulated_dense(x, v, v, _normal(64, 64))  # 17 rows
+    with pytest.raises(ValueError, match="block_k=48"):
+        modulated_dense(_normal(1, 16, 96), _normal(96), _normal(96), _normal(96, 64), block_k=48)
+    with pytest.raises(ValueError, match="modulated_dense"):
+        modulated_dense(_normal(1, 16, 64), v, v, _normal(32, 64))
+    with pytest.raises(ValueError, match="activation"):
+        modulated_dense(_normal(1, 16, 64), v, v, _normal(64, 64), activation="relu")
+    with pytest.raises(ValueError, match="residual_dense"):
+        residual_dense(_normal(1, 16, 32), _normal(1, 16, 64), _normal(32), _normal(64, 64))
+    q, k = _normal(1, 16, 2, 64), _normal(1, 100, 1, 64)
+    with pytest.raises(ValueError, match="pad_keys"):
+        fused_attention(q, k, k, jnp.zeros((1, 100)))
