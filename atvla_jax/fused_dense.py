@@ -9,7 +9,8 @@ bandwidth-bound: docs/performance.md). These two kernels fold the adaLN pieces i
   outputs and the second MLP layer).
 
 Grid: (batch, N / block_n); program (b, j) owns one sample's S rows and `block_n` output columns and
-walks K in `block_k` chunks (f32 accumulation); blocks larger than their dim shrink to it. Triton wants power-of-2 blocks, so S (rows per sample),
+walks K in `block_k` chunks (f32 accumulation); blocks larger than their dim shrink to it, and block_n
+defaults to N / 128 clamped to [16, 64]. Triton wants power-of-2 blocks, so S (rows per sample),
 block_n and block_k must be powers of 2 >= 16 and divide their dims. `shift`, `scale` and `gate` are
 vectors shared by the batch (one flow time per Euler step, as in the fast stream). On CPU the kernels
 run in Pallas' interpreter (for the equivalence tests); on GPU they compile through Triton.
@@ -32,8 +33,12 @@ def check_block(name: str, value: int, dim: int, what: str):
         raise ValueError(f"{name}={value} must be a power of 2 >= 16 dividing {what}={dim}")
 
 
-def _blocks(s: int, k: int, n: int, block_n: int, block_k: int) -> tuple[int, int]:
-    """The block sizes to run (shrunk to their dims), checked against Triton's power-of-2 rule."""
+def _blocks(s: int, k: int, n: int, block_n: int | None, block_k: int) -> tuple[int, int]:
+    """The block sizes to run (shrunk to their dims), checked against Triton's power-of-2 rule. By default
+    block_n = N / 128 clamped to [16, 64]: at batch 1 that gives 64-128 programs, so most SMs stream a
+    slab of the weight (the layer is bandwidth-bound)."""
+    if block_n is None:
+        block_n = min(64, max(16, 1 << max(0, (n // 128).bit_length() - 1)))
     block_n, block_k = min(block_n, n), min(block_k, k)
     check_block("rows per sample S", s, s, "S")
     check_block("block_n", block_n, n, "N")
@@ -97,7 +102,7 @@ def _specs(b: int, s: int, k: int, n: int, block_n: int):
 
 @functools.partial(jax.jit, static_argnames=("activation", "block_n", "block_k"))
 def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Array, b: jax.Array | None = None,
-                    activation: str | None = None, *, block_n: int = 32, block_k: int = 128) -> jax.Array:
+                    activation: str | None = None, *, block_n: int | None = None, block_k: int = 128) -> jax.Array:
     """`act((LN(x) * (1 + scale) + shift) @ w + b)`: x `[B, S, K]`, shift and scale `[K]`, w `[K, N]`,
     b `[N]` or None, activation None | "gelu" -> `[B, S, N]` in x's dtype (LN without affine, eps 1e-6)."""
     bsz, s, k = x.shape
@@ -118,7 +123,7 @@ def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Arr
 
 @functools.partial(jax.jit, static_argnames=("block_n", "block_k"))
 def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, b: jax.Array | None = None,
-                   *, block_n: int = 32, block_k: int = 128) -> jax.Array:
+                   *, block_n: int | None = None, block_k: int = 128) -> jax.Array:
     """`res + gate * (y @ w + b)`: res `[B, S, N]`, y `[B, S, K]`, gate `[N]`, w `[K, N]`, b `[N]` or None
     -> `[B, S, N]` in res's dtype."""
     bsz, s, k = y.shape
