@@ -4,7 +4,7 @@ Grid (batch, query heads); program (b, h) holds its S query rows of head h and w
 head h // G (grouped-query attention) in `block_t` chunks with an online softmax (f32 statistics), so
 neither the logits nor the weights ever leave the chip. Keys and values are token-major `[B, T, Hkv, Dh]`
 -- the SlowCache's own layout, read in place -- with T a multiple of `block_t` (`pad_keys`) and masking
-done by an additive key bias `[B, T]` (`key_bias`: 0 = attend, -inf = masked), computed once per call.
+done by an additive key bias `[B, T]` (`key_bias`: 0 = attend, -1e30 = masked), computed once per call.
 S, Dh and `block_t` must be powers of 2 >= 16 (Triton's blocks); on CPU it runs in Pallas' interpreter.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from jax.experimental.pallas import triton as plgpu
 from atvla_jax.fused_dense import check_block, interpret_mode
 
 BLOCK_T = 64
-
+MASKED = -1e30  # a masked key's bias: finite, so a block with no attended key gives no inf - inf
 
 def padded_length(t: int, block_t: int = BLOCK_T) -> int:
     """T rounded up to a multiple of `block_t` (itself shrunk to the next power of 2 >= 16 of a short T)."""
@@ -33,10 +33,11 @@ def pad_keys(k: jax.Array, t_padded: int) -> jax.Array:
 
 
 def key_bias(mask: jax.Array, t_padded: int | None = None) -> jax.Array:
-    """Key mask `[B, T]` (True = attend) -> additive f32 bias `[B, t_padded]`: 0 where attended, -inf else."""
+    """Key mask `[B, T]` (True = attend) -> additive f32 bias `[B, t_padded]`: 0 where attended, `MASKED`
+    else (the pads too)."""
     t_padded = mask.shape[1] if t_padded is None else t_padded
     mask = jnp.pad(mask, ((0, 0), (0, t_padded - mask.shape[1])))
-    return jnp.where(mask, 0.0, -jnp.inf).astype(jnp.float32)
+    return jnp.where(mask, 0.0, MASKED).astype(jnp.float32)
 
 
 def _attention_kernel(q_ref, k_ref, v_ref, bias_ref, o_ref, *, block_t: int):

@@ -18,6 +18,7 @@ run in Pallas' interpreter (for the equivalence tests); on GPU they compile thro
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +26,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 LN_EPS = 1e-6  # layers.layer_norm's
+GELU_C = (2.0 / math.pi) ** 0.5
 
 
 def check_block(name: str, value: int, dim: int, what: str):
@@ -60,12 +62,13 @@ def _modulated_kernel(x_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, block
 
     def stats(i, acc):
         xc = x_ref[:, chunk(i)].astype(jnp.float32)
-        return acc[0] + xc.sum(-1, keepdims=True), acc[1] + (xc * xc).sum(-1, keepdims=True)
+        return acc[0] + xc.sum(-1), acc[1] + (xc * xc).sum(-1)
 
-    zero = jnp.zeros((s, 1), jnp.float32)
+    zero = jnp.zeros((s,), jnp.float32)
     total, total_sq = jax.lax.fori_loop(0, n_chunks, stats, (zero, zero))
     mean = total / k
     rstd = jax.lax.rsqrt(jnp.maximum(total_sq / k - mean * mean, 0.0) + LN_EPS)
+    mean, rstd = mean[:, None], rstd[:, None]
 
     def matmul(i, acc):
         xc = (x_ref[:, chunk(i)].astype(jnp.float32) - mean) * rstd
@@ -74,8 +77,8 @@ def _modulated_kernel(x_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, block
 
     y = jax.lax.fori_loop(0, n_chunks, matmul, jnp.zeros(o_ref.shape, jnp.float32))
     y = y + b_ref[...].astype(jnp.float32)
-    if activation == "gelu":
-        y = jax.nn.gelu(y, approximate=True)
+    if activation == "gelu":  # jax.nn.gelu(approximate=True), spelled out in ops Triton lowers
+        y = 0.5 * y * (1.0 + jnp.tanh(GELU_C * (y + 0.044715 * y * y * y)))
     o_ref[...] = y.astype(o_ref.dtype)
 
 

@@ -39,6 +39,9 @@ def test_fused_attention_matches_attend_with_grouped_heads_and_a_ragged_mask():
     out = fused_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(mask, t))
     np.testing.assert_allclose(out, attend(q, *head_major(k, v), mask)[0], atol=2e-6)
     assert padded_length(17) == 32 and padded_length(32) == 32
+    late = mask.at[:, :70].set(False)  # the whole first key block masked: no inf - inf, no NaN
+    out = fused_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(late, t))
+    np.testing.assert_allclose(out, attend(q, *head_major(k, v), late)[0], atol=2e-6)
 
 
 def test_shape_rules_give_clear_errors():
