@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from atvla_jax.fused_dense import check_block, interpret_mode
+from atvla_jax.fused_dense import TRITON, check_block, interpret_mode
 
 BLOCK_T = 64
 MASKED = -1e30  # a masked key's bias: finite, so a block with no attended key gives no inf - inf
@@ -80,5 +80,5 @@ def fused_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *
                   pl.BlockSpec((None, t, None, dh), lambda i, h: (i, 0, h // g, 0)),
                   pl.BlockSpec((None, t), lambda i, h: (i, 0))],
         out_specs=pl.BlockSpec((None, s, None, dh), lambda i, h: (i, 0, h, 0)),
-        interpret=interpret_mode(), name="fused_attention")(q, k.astype(q.dtype), v.astype(q.dtype), bias)
+        interpret=interpret_mode(), compiler_params=TRITON, name="fused_attention")(q, k.astype(q.dtype), v.astype(q.dtype), bias)
     return out.reshape(b, s, hq * dh)

@@ -27,6 +27,9 @@ from jax.experimental.pallas import triton as plgpu
 
 LN_EPS = 1e-6  # layers.layer_norm's
 GELU_C = (2.0 / math.pi) ** 0.5
+# Triton's compiler parameters also pick Pallas' Triton backend (its GPU default is Mosaic GPU, whose
+# async copies cap a block at 256 elements per dimension)
+TRITON = plgpu.CompilerParams(num_warps=4, num_stages=2)
 
 
 def check_block(name: str, value: int, dim: int, what: str):
@@ -120,7 +123,7 @@ def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Arr
     return pl.pallas_call(
         functools.partial(_modulated_kernel, block_k=block_k, activation=activation),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), x.dtype), grid=(bsz, n // block_n),
-        in_specs=[rows, vec_k, vec_k, weight, vec_n], out_specs=out, interpret=interpret_mode(),
+        in_specs=[rows, vec_k, vec_k, weight, vec_n], out_specs=out, interpret=interpret_mode(), compiler_params=TRITON,
         name="modulated_dense")(x, shift, scale, w, b)
 
 
@@ -139,5 +142,5 @@ def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, 
     return pl.pallas_call(
         functools.partial(_residual_kernel, block_k=block_k),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), res.dtype), grid=(bsz, n // block_n),
-        in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=interpret_mode(),
+        in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=interpret_mode(), compiler_params=TRITON,
         name="residual_dense")(res, y, gate, w, b)

@@ -59,3 +59,28 @@ def test_shape_rules_give_clear_errors():
     q, k = _normal(1, 16, 2, 64), _normal(1, 100, 1, 64)
     with pytest.raises(ValueError, match="pad_keys"):
         fused_attention(q, k, k, jnp.zeros((1, 100)))
+
+
+def test_kernels_lower_to_triton_for_cuda_without_a_gpu(monkeypatch):
+    """Cross-platform lowering (jax.export for "cuda") runs Pallas' Triton lowering here, on CPU: every
+    kernel must become a Triton custom call (not Mosaic GPU, whose copies cap blocks at 256 per dim)."""
+    from jax import export
+
+    from atvla_jax import fused_attention as fa
+    from atvla_jax import fused_dense as fd
+    monkeypatch.setattr(fd, "interpret_mode", lambda: False)
+    monkeypatch.setattr(fa, "interpret_mode", lambda: False)
+    s, bf = jax.ShapeDtypeStruct, jnp.bfloat16
+    kernels = {
+        "modulated_dense": (lambda x, a, c, w, b: fd.modulated_dense(x, a, c, w, b, "gelu"),
+                            s((1, 32, 1024), bf), s((1024,), bf), s((1024,), bf), s((1024, 4096), bf), s((4096,), bf)),
+        "residual_dense": (fd.residual_dense, s((1, 32, 1024), bf), s((1, 32, 4096), bf), s((1024,), bf),
+                           s((4096, 1024), bf), s((1024,), bf)),
+        "fused_attention": (fa.fused_attention, s((1, 32, 16, 64), bf), s((1, 832, 8, 64), bf),
+                            s((1, 832, 8, 64), bf), s((1, 832), jnp.float32)),
+    }
+    triton = "__gpu$xla.gpu.triton"
+    for name, (fn, *args) in kernels.items():
+        exported = export.export(jax.jit(fn), platforms=["cuda"],
+                                 disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(*args)
+        assert f"@{triton}" in exported.mlir_module(), name
