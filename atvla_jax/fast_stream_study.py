@@ -79,26 +79,27 @@ def count_launches(hlo_text: str) -> int:
 
 def variants(device: str, cfg):
     """(name, config overrides, XLA compiler options) of every timed variant on this device."""
-    out = [("baseline: fori_loop, einsum attention", {}, {}),
-           ("unrolled Euler steps", {"unroll_steps": True}, {})]
-    if device == "gpu":
+    out = [("baseline: fori_loop, einsum attention", {}, {})]
+    if device == "gpu":  # most informative first: a time box that cuts the study short keeps these
         graphs = {"xla_gpu_enable_command_buffer": COMMAND_BUFFER_ALL, "xla_gpu_graph_min_graph_size": 1}
         pallas = {"unroll_steps": True, "expert_kernels": "pallas"}
         all_pallas = {**pallas, "attention_impl": "pallas"}
         out += [
-            ("fori_loop + CUDA graphs incl. while", {}, graphs),
             ("unrolled + CUDA graphs", {"unroll_steps": True}, graphs),
             ("unrolled + Pallas dense + Pallas attention", all_pallas, {}),
             ("unrolled + Pallas dense + Pallas attn + graphs", all_pallas, graphs),
+            ("unrolled + Pallas dense + cuDNN + graphs", {**pallas, "attention_impl": "cudnn"}, graphs),
+            ("unrolled Euler steps", {"unroll_steps": True}, {}),
+            ("fori_loop + CUDA graphs incl. while", {}, graphs),
             ("unrolled + Pallas dense", pallas, {}),
             ("unrolled + CUDA graphs, cuBLAS GEMMs", {"unroll_steps": True},
              {**graphs, "xla_gpu_enable_triton_gemm": False}),
             ("unrolled + cuDNN fused attention", {"unroll_steps": True, "attention_impl": "cudnn"}, {}),
             ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "attention_impl": "cudnn"}, graphs),
-            ("unrolled + Pallas dense + cuDNN + graphs", {**pallas, "attention_impl": "cudnn"}, graphs),
         ]
     else:
-        out.append(("unrolled + XLA fused attention", {"unroll_steps": True, "attention_impl": "xla"}, {}))
+        out += [("unrolled Euler steps", {"unroll_steps": True}, {}),
+                ("unrolled + XLA fused attention", {"unroll_steps": True, "attention_impl": "xla"}, {})]
     out += [("1 flow step (unrolled)", {"unroll_steps": True, "flow_steps": 1}, {}),
             (f"{cfg.expert_layers // 2} expert layers (unrolled)",
              {"unroll_steps": True, "expert_layers": cfg.expert_layers // 2}, {})]

@@ -29,13 +29,14 @@ def test_fori_loop_launches_count_each_trip_like_the_unrolled_program():
 
 
 def test_best_variant_becomes_serve_bench_arguments_that_parse():
+    fastest = "unrolled + Pallas dense + cuDNN + graphs"
     rows = []
-    for i, (name, overrides, options) in enumerate(variants("gpu", config.get("sim_small"))):
-        rows.append({"variant": name, "p50_ms": 10.0 - i, "serve_bench_args": serve_bench_args(overrides, options)})
-    # the shape-changing variants (1 flow step, half the layers) are fastest here but cannot be served as go1
-    assert rows[-1]["serve_bench_args"] is None and rows[-2]["serve_bench_args"] is None
+    for name, overrides, options in variants("gpu", config.get("sim_small")):
+        # the shape-changing variants (1 flow step, half the layers) are fastest but cannot be served as go1
+        p50 = 1.0 if "flow step" in name or "expert layers" in name else 2.0 if name == fastest else 10.0
+        rows.append({"variant": name, "p50_ms": p50, "serve_bench_args": serve_bench_args(overrides, options)})
+    assert [r["serve_bench_args"] for r in rows if r["p50_ms"] == 1.0] == [None, None]
     best = best_serve_bench_args({"rows": rows})
-    assert rows[-3]["variant"] == "unrolled + Pallas dense + cuDNN + graphs"  # the fastest same-shape row here
     assert best[:5] == ["--unroll-steps", "--attention-impl", "cudnn", "--expert-kernels", "pallas"]
     assert best[5] == "--xla-flags" and "--xla_gpu_enable_command_buffer=" in best[6]
     assert best_serve_bench_args({"rows": [{"variant": "x", "error": "boom", "serve_bench_args": []}]}) == []
