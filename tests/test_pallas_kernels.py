@@ -84,3 +84,32 @@ def test_kernels_lower_to_triton_for_cuda_without_a_gpu(monkeypatch):
         exported = export.export(jax.jit(fn), platforms=["cuda"],
                                  disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(*args)
         assert f"@{triton}" in exported.mlir_module(), name
+
+
+def test_the_all_pallas_fast_stream_lowers_for_cuda(monkeypatch):
+    """The whole `sim` fast stream with Pallas dense and attention kernels lowers for cuda on CPU."""
+    import dataclasses
+
+    from jax import export
+
+    from atvla_jax import config, observations, policy
+    from atvla_jax import fused_attention as fa
+    from atvla_jax import fused_dense as fd
+    from atvla_jax.serve_bench import random_obs
+    from atvla_jax.slow_cache import SlowCache
+    monkeypatch.setattr(fd, "interpret_mode", lambda: False)
+    monkeypatch.setattr(fa, "interpret_mode", lambda: False)
+    cfg = config.get("sim", dtype="bfloat16", unroll_steps=True, expert_kernels="pallas", attention_impl="pallas")
+    params = jax.eval_shape(lambda k: policy.cast_params(policy.init(k, dataclasses.replace(cfg, slow_layers=1)),
+                                                         jnp.bfloat16), jax.random.key(0))
+    shape = (cfg.expert_layers, 1, cfg.n_slow_tokens, cfg.expert_kv_heads, cfg.expert_head_dim)
+    cache = SlowCache(keys=jax.ShapeDtypeStruct(shape, jnp.bfloat16), values=jax.ShapeDtypeStruct(shape, jnp.bfloat16),
+                      mask=jax.ShapeDtypeStruct((1, cfg.n_slow_tokens), jnp.bool_))
+    fast_in = observations.select_fast(random_obs(cfg, 1, 0), cfg)
+    triton = "__gpu$xla.gpu.triton"
+    exported = export.export(jax.jit(lambda p, c, o, k: policy.fast_stream(p, c, o, k, cfg)), platforms=["cuda"],
+                             disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(
+        params, cache, fast_in, jax.random.key(1))
+    text = exported.mlir_module()
+    # one per distinct kernel: modulated q/k/v, q, fc1; residual o (self = cross), fc2; self and cross attention
+    assert text.count(f"@{triton}") == 7
