@@ -13,6 +13,7 @@ from atvla_jax.attention import head_major
 from atvla_jax.config import Config
 from atvla_jax.dit_block import N_MODULATIONS, dit_block, init_dit_block
 from atvla_jax.fused_attention import key_bias, pad_keys, padded_length
+from atvla_jax.fused_dense import pow2_block
 from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
 from atvla_jax.slow_cache import SlowCache
 
@@ -69,7 +70,7 @@ def pad_tokens(x: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array | None]:
     if "pallas" not in (cfg.expert_kernels, cfg.attention_impl):
         return x, None
     b, s, _ = x.shape
-    padded = max(16, 1 << (s - 1).bit_length())
+    padded = pow2_block(s)
     mask = jnp.broadcast_to(jnp.arange(padded) < s, (b, padded))
     return jnp.pad(x, ((0, 0), (0, padded - s), (0, 0))), mask
 

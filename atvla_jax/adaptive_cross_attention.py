@@ -10,9 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.attention import attend, attend_fused, init_attention, project_out, project_q
+from atvla_jax.attention import attend, attend_tokens, init_attention, project_out, project_q
 from atvla_jax.config import Config
-from atvla_jax.fused_attention import fused_attention
 
 
 def select_query_token(state_token: jax.Array, tactile_token: jax.Array | None, active: jax.Array | None,
@@ -46,8 +45,6 @@ def attend_cache(q: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Arr
     """Queries `q [B, S, Hq, Dh]` against one layer's cache laid out for `impl` (see `cross_attention`;
     for "pallas" the keys are padded and `mask` is the key bias, `fused_attention.key_bias`)
     -> (`[B, S, Hq * Dh]`, weights `[B, Hq, S, T]` or None for the fused kernels)."""
-    if impl == "einsum":
+    if impl == "einsum":  # the cache is already head-major, and only this path returns weights
         return attend(q, keys.astype(q.dtype), values.astype(q.dtype), mask)
-    if impl == "pallas":
-        return fused_attention(q, keys, values, mask), None
-    return attend_fused(q, keys, values, mask, impl), None
+    return attend_tokens(q, keys, values, mask, impl), None

@@ -42,8 +42,8 @@ def dit_block(params: dict, x: jax.Array, time_mod: jax.Array, keys: jax.Array, 
               self_mask: jax.Array | None = None):
     """One block.
 
-    x `[B, S, D]` (S = 1 + H, or padded to a power of 2 for `cfg.expert_kernels == "pallas"`, the pad
-    tokens masked out as keys by `self_mask [B, S]`), time_mod `[B or 1, 9, D]` (shared time modulation;
+    x `[B, S, D]` (S = 1 + H, or padded to a power of 2 for the Pallas kernels, `action_expert.pad_tokens`,
+    the pad tokens masked out as keys by `self_mask [B, S]`), time_mod `[B or 1, 9, D]` (shared time modulation;
     1 for "pallas"), this layer's cache laid out for `impl` (`action_expert.layer_caches`), mask `[B, T]`.
     Returns `[B, S, D]` (and cross-attention weights `[B, Hq, S, T]`, None for the fused kernels).
     """

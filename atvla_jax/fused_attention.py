@@ -16,14 +16,14 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from atvla_jax.fused_dense import TRITON, check_block, interpret_mode
+from atvla_jax.fused_dense import TRITON, block_slice, check_block, interpret_mode, pow2_block
 
 BLOCK_T = 64
 MASKED = -1e30  # a masked key's bias: finite, so a block with no attended key gives no inf - inf
 
 def padded_length(t: int, block_t: int = BLOCK_T) -> int:
     """T rounded up to a multiple of `block_t` (itself shrunk to the next power of 2 >= 16 of a short T)."""
-    block_t = min(block_t, max(16, 1 << (t - 1).bit_length()))
+    block_t = min(block_t, pow2_block(t))
     return -(-t // block_t) * block_t
 
 
@@ -46,7 +46,7 @@ def _attention_kernel(q_ref, k_ref, v_ref, bias_ref, o_ref, *, block_t: int):
 
     def body(i, carry):
         o, m, l = carry
-        c = pl.ds(pl.multiple_of(i * block_t, block_t), block_t)
+        c = block_slice(i, block_t)
         logits = plgpu.dot(q, k_ref[c, :], trans_b=True) * (dh ** -0.5) + bias_ref[c][None, :]  # [S, block_t]
         m_next = jnp.maximum(m, logits.max(-1))
         correction = jnp.exp(m - m_next)

@@ -38,6 +38,16 @@ def check_block(name: str, value: int, dim: int, what: str):
         raise ValueError(f"{name}={value} must be a power of 2 >= 16 dividing {what}={dim}")
 
 
+def pow2_block(n: int) -> int:
+    """The smallest power of 2 >= max(n, 16): a length Triton can tile (pad to it)."""
+    return max(16, 1 << (n - 1).bit_length())
+
+
+def block_slice(i, size: int):
+    """The `i`-th block of `size` elements along a ref's axis, as a Pallas slice."""
+    return pl.ds(pl.multiple_of(i * size, size), size)
+
+
 def _blocks(s: int, k: int, n: int, block_n: int | None, block_k: int) -> tuple[int, int]:
     """The block sizes to run (shrunk to their dims), checked against Triton's power-of-2 rule. By default
     block_n = N / 128 clamped to [16, 64]: at batch 1 that gives 64-128 programs, so most SMs stream a
@@ -61,7 +71,7 @@ def _modulated_kernel(x_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, block
     n_chunks = k // block_k
 
     def chunk(i):
-        return pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
+        return block_slice(i, block_k)
 
     def stats(i, acc):
         xc = x_ref[:, chunk(i)].astype(jnp.float32)
@@ -89,7 +99,7 @@ def _residual_kernel(res_ref, y_ref, gate_ref, w_ref, b_ref, o_ref, *, block_k: 
     k = y_ref.shape[1]
 
     def matmul(i, acc):
-        c = pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
+        c = block_slice(i, block_k)
         return acc + plgpu.dot(y_ref[:, c].astype(w_ref.dtype), w_ref[c, :])
 
     out = jax.lax.fori_loop(0, k // block_k, matmul, jnp.zeros(o_ref.shape, jnp.float32))
@@ -97,7 +107,7 @@ def _residual_kernel(res_ref, y_ref, gate_ref, w_ref, b_ref, o_ref, *, block_k: 
     o_ref[...] = out.astype(o_ref.dtype)
 
 
-def _specs(b: int, s: int, k: int, n: int, block_n: int):
+def _specs(s: int, k: int, block_n: int):
     rows = pl.BlockSpec((None, s, k), lambda i, j: (i, 0, 0))  # one sample's rows, all of K
     vec_k = pl.BlockSpec((k,), lambda i, j: (0,))
     weight = pl.BlockSpec((k, block_n), lambda i, j: (0, j))
@@ -119,7 +129,7 @@ def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Arr
         raise ValueError(f"activation={activation!r}: expected None or 'gelu'")
     block_n, block_k = _blocks(s, k, n, block_n, block_k)
     b = jnp.zeros((n,), x.dtype) if b is None else b
-    rows, vec_k, weight, vec_n, out = _specs(bsz, s, k, n, block_n)
+    rows, vec_k, weight, vec_n, out = _specs(s, k, block_n)
     return pl.pallas_call(
         functools.partial(_modulated_kernel, block_k=block_k, activation=activation),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), x.dtype), grid=(bsz, n // block_n),
@@ -138,7 +148,7 @@ def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, 
         raise ValueError(f"residual_dense: res {res.shape}, y {y.shape}, gate {gate.shape}, w {w.shape}")
     block_n, block_k = _blocks(s, k, n, block_n, block_k)
     b = jnp.zeros((n,), res.dtype) if b is None else b
-    rows, _, weight, vec_n, out = _specs(bsz, s, k, n, block_n)
+    rows, _, weight, vec_n, out = _specs(s, k, block_n)
     return pl.pallas_call(
         functools.partial(_residual_kernel, block_k=block_k),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), res.dtype), grid=(bsz, n // block_n),
