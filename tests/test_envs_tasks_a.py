@@ -1,5 +1,4 @@
 """stamp, pick_place, open_drawer: jitted scripted rollouts reach their sub-stages, no NaN."""
-import jax
 import numpy as np
 import pytest
 

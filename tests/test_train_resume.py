@@ -4,7 +4,6 @@ pretrained weights is checked on the end-to-end run's checkpoints, tests/test_tr
 import os
 import sys
 
-import jax
 import numpy as np
 import pytest
 

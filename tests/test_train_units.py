@@ -1,6 +1,5 @@
 """Unit tests of train/: AdamW against a hand-computed step, schedule, clipping, Wilson intervals,
 checkpoints (round trip, corrupt, mismatched), dataset offset sampling and masks."""
-import json
 import math
 import os
 

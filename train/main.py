@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -130,7 +129,6 @@ def _tcfg(args, stage: str, steps: int | None):
 
 
 def stage_pretrain(args, mesh) -> str:
-    from train import policy
     from train.dataset import DemoDataset
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
@@ -146,7 +144,6 @@ def stage_pretrain(args, mesh) -> str:
 
 
 def stage_finetune(args, mesh) -> list[str]:
-    from train import policy
     from train.dataset import DemoDataset
     from train.trainer import load_policy, train_stage
     init = load_policy(args.init or os.path.join(args.run, "pretrain"))

@@ -161,7 +161,7 @@ def controller(h):
     return scripted.init_cstate(xy=jnp.zeros(2), psi=jnp.zeros(()), s=jnp.zeros(()))
 
   def act(c, state, force6d):
-    d, params = state.data, state.params
+    d = state.data
     phase, s = c["phase"], state.obs["state"]
     fin = d.geom_xpos[h.geom("bag_fin")]
     tab = d.geom_xpos[h.geom("zip_tab")]
