@@ -80,5 +80,6 @@ def fused_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *
                   pl.BlockSpec((None, t, None, dh), lambda i, h: (i, 0, h // g, 0)),
                   pl.BlockSpec((None, t), lambda i, h: (i, 0))],
         out_specs=pl.BlockSpec((None, s, None, dh), lambda i, h: (i, 0, h, 0)),
-        interpret=interpret_mode(), compiler_params=TRITON, name="fused_attention")(q, k.astype(q.dtype), v.astype(q.dtype), bias)
+        interpret=interpret_mode(), compiler_params=TRITON,
+        name=f"fused_attention_{s}x{t}_h{hq}_kv{hkv}_d{dh}_t{block_t}")(q, k.astype(q.dtype), v.astype(q.dtype), bias)
     return out.reshape(b, s, hq * dh)

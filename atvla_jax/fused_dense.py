@@ -61,6 +61,12 @@ def _blocks(s: int, k: int, n: int, block_n: int | None, block_k: int) -> tuple[
     return block_n, block_k
 
 
+def kernel_name(kind: str, s: int, k: int, n: int, block_n: int, block_k: int) -> str:
+    """The kernel's name in profiles: its kind, S x K x N and blocks (`modulated_dense_32x1024x2048_n16_k128`),
+    so a trace's per-kernel times read as one layer shape and tiling each."""
+    return f"{kind}_{s}x{k}x{n}_n{block_n}_k{block_k}"
+
+
 def interpret_mode() -> bool:
     """Pallas kernels compile through Triton on GPU and run in Pallas' interpreter elsewhere."""
     return jax.default_backend() != "gpu"
@@ -134,7 +140,7 @@ def modulated_dense(x: jax.Array, shift: jax.Array, scale: jax.Array, w: jax.Arr
         functools.partial(_modulated_kernel, block_k=block_k, activation=activation),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), x.dtype), grid=(bsz, n // block_n),
         in_specs=[rows, vec_k, vec_k, weight, vec_n], out_specs=out, interpret=interpret_mode(), compiler_params=TRITON,
-        name="modulated_dense")(x, shift, scale, w, b)
+        name=kernel_name("modulated_dense" + ("_gelu" if activation else ""), s, k, n, block_n, block_k))(x, shift, scale, w, b)
 
 
 @functools.partial(jax.jit, static_argnames=("block_n", "block_k"))
@@ -153,4 +159,4 @@ def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, 
         functools.partial(_residual_kernel, block_k=block_k),
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), res.dtype), grid=(bsz, n // block_n),
         in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=interpret_mode(), compiler_params=TRITON,
-        name="residual_dense")(res, y, gate, w, b)
+        name=kernel_name("residual_dense", s, k, n, block_n, block_k))(res, y, gate, w, b)

@@ -23,7 +23,7 @@ import os
 
 KINDS = (  # (kind, name fragments, lower case); first match wins
     ("attention", ("fmha", "flash", "cudnn", "attention", "sdpa")),
-    ("gemm", ("gemm", "cublas", "cutlass", "xmma", "matmul", "dot", "sm90_", "sm80_", "wgmma")),
+    ("gemm", ("_dense", "gemm", "cublas", "cutlass", "xmma", "matmul", "dot", "sm90_", "sm80_", "wgmma")),
     ("copy", ("memcpy", "memset", "copy", "transpose")),
 )
 
@@ -120,5 +120,5 @@ def format_summary(s: dict) -> str:
              f"({100 * s['busy_fraction_of_span']:.0f}% of the kernel span), median kernel {s['median_kernel_us']:.1f} us"]
     lines += [f"    {kind:9s} {v['per_call']:7.0f}/call {v['ms_per_call']:8.3f} ms" for kind, v in s["kinds"].items()]
     lines += [f"    {k['ms_per_call']:8.3f} ms {k['per_call']:6.0f}x {k['mean_us']:7.1f} us  {k['name'][:70]}"
-              for k in s["top_kernels"][:6]]
+              for k in s["top_kernels"][:8]]
     return "\n".join(lines)

@@ -71,19 +71,20 @@ def test_kernels_lower_to_triton_for_cuda_without_a_gpu(monkeypatch):
     monkeypatch.setattr(fd, "interpret_mode", lambda: False)
     monkeypatch.setattr(fa, "interpret_mode", lambda: False)
     s, bf = jax.ShapeDtypeStruct, jnp.bfloat16
-    kernels = {
-        "modulated_dense": (lambda x, a, c, w, b: fd.modulated_dense(x, a, c, w, b, "gelu"),
+    kernels = {  # the kernel's profile name (kind, S x K x N, blocks) -> (function, argument shapes)
+        "modulated_dense_gelu_32x1024x4096_n32_k128": (lambda x, a, c, w, b: fd.modulated_dense(x, a, c, w, b, "gelu"),
                             s((1, 32, 1024), bf), s((1024,), bf), s((1024,), bf), s((1024, 4096), bf), s((4096,), bf)),
-        "residual_dense": (fd.residual_dense, s((1, 32, 1024), bf), s((1, 32, 4096), bf), s((1024,), bf),
+        "residual_dense_32x4096x1024_n16_k128": (fd.residual_dense, s((1, 32, 1024), bf), s((1, 32, 4096), bf), s((1024,), bf),
                            s((4096, 1024), bf), s((1024,), bf)),
-        "fused_attention": (fa.fused_attention, s((1, 32, 16, 64), bf), s((1, 832, 8, 64), bf),
+        "fused_attention_32x832_h16_kv8_d64_t64": (fa.fused_attention, s((1, 32, 16, 64), bf), s((1, 832, 8, 64), bf),
                             s((1, 832, 8, 64), bf), s((1, 832), jnp.float32)),
     }
     triton = "__gpu$xla.gpu.triton"
     for name, (fn, *args) in kernels.items():
         exported = export.export(jax.jit(fn), platforms=["cuda"],
                                  disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(*args)
-        assert f"@{triton}" in exported.mlir_module(), name
+        text = exported.mlir_module()
+        assert f"@{triton}" in text and name in text, name
 
 
 def test_the_all_pallas_fast_stream_lowers_for_cuda(monkeypatch):
