@@ -59,6 +59,11 @@ def _attention_kernel(q_ref, k_ref, v_ref, bias_ref, o_ref, *, block_t: int):
     o_ref[...] = (o / l[:, None]).astype(o_ref.dtype)
 
 
+def kernel_name(s: int, t: int, hq: int, hkv: int, dh: int, block_t: int) -> str:
+    """The kernel's name in profiles: S queries x T keys, heads, head dim and key block."""
+    return f"fused_attention_{s}x{t}_h{hq}_kv{hkv}_d{dh}_t{block_t}"
+
+
 @functools.partial(jax.jit, static_argnames=("block_t",))
 def fused_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *, block_t: int = BLOCK_T) -> jax.Array:
     """Softmax attention: q `[B, S, Hq, Dh]`, token-major k and v `[B, T, Hkv, Dh]`, bias `[B, T]` (f32,
@@ -81,5 +86,5 @@ def fused_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *
                   pl.BlockSpec((None, t), lambda i, h: (i, 0))],
         out_specs=pl.BlockSpec((None, s, None, dh), lambda i, h: (i, 0, h, 0)),
         interpret=interpret_mode(), compiler_params=TRITON,
-        name=f"fused_attention_{s}x{t}_h{hq}_kv{hkv}_d{dh}_t{block_t}")(q, k.astype(q.dtype), v.astype(q.dtype), bias)
+        name=kernel_name(s, t, hq, hkv, dh, block_t))(q, k.astype(q.dtype), v.astype(q.dtype), bias)
     return out.reshape(b, s, hq * dh)
