@@ -219,8 +219,8 @@ def run(args) -> dict:
                 row["gb_per_s"] = entry["bytes"] / (us * 1e-6) / 1e9
         result["shapes"].append(entry)
         print(format_shape(entry), flush=True)
-    with open(args.json or f"kernel_bench_{cfg.name}_{args.device}.json", "w") as fh:
-        json.dump(result, fh, indent=1)
+        with open(args.json or f"kernel_bench_{cfg.name}_{args.device}.json", "w") as fh:  # after each shape:
+            json.dump(result, fh, indent=1)  # a time box that cuts the run short keeps what finished
     return result
 
 
