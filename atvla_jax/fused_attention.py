@@ -14,9 +14,8 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as plgpu
 
-from atvla_jax.fused_dense import TRITON, block_slice, check_block, interpret_mode, pow2_block
+from atvla_jax.fused_dense import TRITON, block_slice, check_block, dot, interpret_mode, pow2_block
 
 BLOCK_T = 64
 MASKED = -1e30  # a masked key's bias: finite, so a block with no attended key gives no inf - inf
@@ -47,12 +46,12 @@ def _attention_kernel(q_ref, k_ref, v_ref, bias_ref, o_ref, *, block_t: int):
     def body(i, carry):
         o, m, l = carry
         c = block_slice(i, block_t)
-        logits = plgpu.dot(q, k_ref[c, :], trans_b=True) * (dh ** -0.5) + bias_ref[c][None, :]  # [S, block_t]
+        logits = dot(q, k_ref[c, :], trans_b=True) * (dh ** -0.5) + bias_ref[c][None, :]  # [S, block_t]
         m_next = jnp.maximum(m, logits.max(-1))
         correction = jnp.exp(m - m_next)
         p = jnp.exp(logits - m_next[:, None])
         v = v_ref[c, :]
-        return correction[:, None] * o + plgpu.dot(p.astype(v.dtype), v), m_next, correction * l + p.sum(-1)
+        return correction[:, None] * o + dot(p.astype(v.dtype), v), m_next, correction * l + p.sum(-1)
 
     init = (jnp.zeros((s, dh), jnp.float32), jnp.full((s,), -jnp.inf, jnp.float32), jnp.zeros((s,), jnp.float32))
     o, _, l = jax.lax.fori_loop(0, k_ref.shape[0] // block_t, body, init)
@@ -80,11 +79,11 @@ def fused_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *
     out = pl.pallas_call(
         functools.partial(_attention_kernel, block_t=block_t),
         out_shape=jax.ShapeDtypeStruct((b, s, hq, dh), q.dtype), grid=(b, hq),
-        in_specs=[pl.BlockSpec((None, s, None, dh), lambda i, h: (i, 0, h, 0)),
-                  pl.BlockSpec((None, t, None, dh), lambda i, h: (i, 0, h // g, 0)),
-                  pl.BlockSpec((None, t, None, dh), lambda i, h: (i, 0, h // g, 0)),
-                  pl.BlockSpec((None, t), lambda i, h: (i, 0))],
-        out_specs=pl.BlockSpec((None, s, None, dh), lambda i, h: (i, 0, h, 0)),
+        in_specs=[pl.BlockSpec((pl.squeezed, s, pl.squeezed, dh), lambda i, h: (i, 0, h, 0)),
+                  pl.BlockSpec((pl.squeezed, t, pl.squeezed, dh), lambda i, h: (i, 0, h // g, 0)),
+                  pl.BlockSpec((pl.squeezed, t, pl.squeezed, dh), lambda i, h: (i, 0, h // g, 0)),
+                  pl.BlockSpec((pl.squeezed, t), lambda i, h: (i, 0))],
+        out_specs=pl.BlockSpec((pl.squeezed, s, pl.squeezed, dh), lambda i, h: (i, 0, h, 0)),
         interpret=interpret_mode(), compiler_params=TRITON,
         name=kernel_name(s, t, hq, hkv, dh, block_t))(q, k.astype(q.dtype), v.astype(q.dtype), bias)
     return out.reshape(b, s, hq * dh)

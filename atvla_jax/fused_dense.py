@@ -67,6 +67,13 @@ def kernel_name(kind: str, s: int, k: int, n: int, block_n: int, block_k: int) -
     return f"{kind}_{s}x{k}x{n}_n{block_n}_k{block_k}"
 
 
+def dot(a: jax.Array, b: jax.Array, trans_b: bool = False) -> jax.Array:
+    """`a @ b` (or `a @ b.T`) of 2-D blocks with f32 accumulation, as Triton's `tl.dot` (spelled as
+    `lax.dot_general`: Pallas' own `dot` has moved between modules across JAX versions)."""
+    dims = (((1,), (1 if trans_b else 0,)), ((), ()))
+    return jax.lax.dot_general(a, b, dims, preferred_element_type=jnp.float32)
+
+
 def interpret_mode() -> bool:
     """Pallas kernels compile through Triton on GPU and run in Pallas' interpreter elsewhere."""
     return jax.default_backend() != "gpu"
@@ -92,7 +99,7 @@ def _modulated_kernel(x_ref, shift_ref, scale_ref, w_ref, b_ref, o_ref, *, block
     def matmul(i, acc):
         xc = (x_ref[:, chunk(i)].astype(jnp.float32) - mean) * rstd
         xc = xc * (1.0 + scale_ref[chunk(i)].astype(jnp.float32)) + shift_ref[chunk(i)].astype(jnp.float32)
-        return acc + plgpu.dot(xc.astype(w_ref.dtype), w_ref[chunk(i), :])
+        return acc + dot(xc.astype(w_ref.dtype), w_ref[chunk(i), :])
 
     y = jax.lax.fori_loop(0, n_chunks, matmul, jnp.zeros(o_ref.shape, jnp.float32))
     y = y + b_ref[...].astype(jnp.float32)
@@ -106,7 +113,7 @@ def _residual_kernel(res_ref, y_ref, gate_ref, w_ref, b_ref, o_ref, *, block_k: 
 
     def matmul(i, acc):
         c = block_slice(i, block_k)
-        return acc + plgpu.dot(y_ref[:, c].astype(w_ref.dtype), w_ref[c, :])
+        return acc + dot(y_ref[:, c].astype(w_ref.dtype), w_ref[c, :])
 
     out = jax.lax.fori_loop(0, k // block_k, matmul, jnp.zeros(o_ref.shape, jnp.float32))
     out = res_ref[...].astype(jnp.float32) + gate_ref[...].astype(jnp.float32) * (out + b_ref[...].astype(jnp.float32))
@@ -114,11 +121,11 @@ def _residual_kernel(res_ref, y_ref, gate_ref, w_ref, b_ref, o_ref, *, block_k: 
 
 
 def _specs(s: int, k: int, block_n: int):
-    rows = pl.BlockSpec((None, s, k), lambda i, j: (i, 0, 0))  # one sample's rows, all of K
+    rows = pl.BlockSpec((pl.squeezed, s, k), lambda i, j: (i, 0, 0))  # one sample's rows, all of K
     vec_k = pl.BlockSpec((k,), lambda i, j: (0,))
     weight = pl.BlockSpec((k, block_n), lambda i, j: (0, j))
     vec_n = pl.BlockSpec((block_n,), lambda i, j: (j,))
-    out = pl.BlockSpec((None, s, block_n), lambda i, j: (i, 0, j))
+    out = pl.BlockSpec((pl.squeezed, s, block_n), lambda i, j: (i, 0, j))
     return rows, vec_k, weight, vec_n, out
 
 
