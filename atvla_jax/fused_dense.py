@@ -45,7 +45,7 @@ def pow2_block(n: int) -> int:
 
 def block_slice(i, size: int):
     """The `i`-th block of `size` elements along a ref's axis, as a Pallas slice."""
-    return pl.ds(pl.multiple_of(i * size, size), size)
+    return pl.dslice(pl.multiple_of(i * size, size), size)
 
 
 def _blocks(s: int, k: int, n: int, block_n: int | None, block_k: int) -> tuple[int, int]:
