@@ -49,7 +49,9 @@ def attend_fused(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | Non
     q `[B, S, Hq, Dh]`, k and v token-major `[B, T, Hkv, Dh]`, mask `[B, T]` or None -> `[B, S, Hq * Dh]`.
     """
     b, s, hq, dh = q.shape
-    m = None if mask is None else mask[:, None, None, :]
+    # a mask of the full query x key shape: cuDNN (JAX 0.11.2, H100) rejects one broadcast over the queries
+    # ("Bias must have same seq length as QKV, got 1 and 800")
+    m = None if mask is None else jnp.broadcast_to(mask[:, None, None, :], (b, 1, s, k.shape[1]))
     out = jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, implementation=implementation)
     return out.reshape(b, s, hq * dh)
 
