@@ -227,26 +227,20 @@ def run(args):
 
 
 def profile_calls(compiled, sets, calls: int) -> dict:
-    """Trace `calls` calls of `compiled` (rotating over `sets`) and summarise the device kernels; the trace
-    itself is deleted (it can be tens of MB)."""
-    import shutil
-    import tempfile
-
+    """Trace `calls` calls of `compiled` (rotating over `sets`) and summarise the device kernels."""
     import jax
 
-    from atvla_jax.trace_summary import find_trace, summarize
-    log_dir = tempfile.mkdtemp(prefix="fast_stream_trace_")
+    from atvla_jax.trace_summary import record, summarize
+
+    def run():
+        for i in range(calls):
+            jax.block_until_ready(compiled(*sets[i % len(sets)]))
     try:
-        with jax.profiler.trace(log_dir, create_perfetto_trace=True):
-            for i in range(calls):
-                jax.block_until_ready(compiled(*sets[i % len(sets)]))
-        summary = summarize(find_trace(log_dir), calls)
+        summary = record(run, lambda path: summarize(path, calls))
         summary.pop("trace")
         return summary
     except Exception as e:  # the profile is extra: a backend without a tracer still gets its timings
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
-    finally:
-        shutil.rmtree(log_dir, ignore_errors=True)
 
 
 def _write(path: str, result: dict):

@@ -23,9 +23,6 @@ import argparse
 import dataclasses
 import itertools
 import json
-import shutil
-import tempfile
-import time
 
 BLOCK_N = (16, 32, 64)
 BLOCK_K = (128, 256, 512)
@@ -67,8 +64,9 @@ def block_shapes(cfg) -> list[Shape]:
 
 def candidates(shape: Shape) -> list[dict]:
     """The block sizes to try for `shape` (those Triton's power-of-2 rule allows)."""
+    from atvla_jax.fused_dense import pow2_block
     if shape.kind == "attention":
-        return [{"block_t": t} for t in BLOCK_T if t <= max(16, 1 << (shape.t - 1).bit_length())]
+        return [{"block_t": t} for t in BLOCK_T if t <= pow2_block(shape.t)]
     return [{"block_n": n, "block_k": k} for n, k in itertools.product(BLOCK_N, BLOCK_K)
             if n <= shape.n and k <= shape.k and shape.n % n == 0 and shape.k % k == 0]
 
@@ -139,13 +137,13 @@ def profile_name(shape: Shape, blocks: dict) -> str:
     return fd.kernel_name(kind[shape.kind], shape.s, shape.k, shape.n, blocks["block_n"], blocks["block_k"])
 
 
-def device_us_by_name(log_dir: str, calls: int) -> dict[str, float]:
-    """Mean device us per call of each kernel name in the trace under `log_dir` (empty on CPU)."""
+def device_us_by_name(trace: str, calls: int) -> dict[str, float]:
+    """Mean device us per call of each kernel name in the `trace` file (empty on CPU)."""
     import collections
 
-    from atvla_jax.trace_summary import device_events, find_trace, load_events
+    from atvla_jax.trace_summary import device_events, load_events
     total = collections.defaultdict(float)
-    for _, dur, name in device_events(load_events(find_trace(log_dir)), "Stream"):
+    for _, dur, name in device_events(load_events(trace), "Stream"):
         total[name] += dur
     return {name: t / calls for name, t in total.items()}
 
@@ -153,25 +151,13 @@ def device_us_by_name(log_dir: str, calls: int) -> dict[str, float]:
 def traced(fn, calls: int) -> dict[str, float]:
     """Run `fn()` `calls` times (block_until_ready) under `jax.profiler`; `device_us_by_name` of the trace."""
     import jax
-    log_dir = tempfile.mkdtemp(prefix="kernel_bench_trace_")
-    try:
-        with jax.profiler.trace(log_dir, create_perfetto_trace=True):
-            for _ in range(calls):
-                jax.block_until_ready(fn())
-        return device_us_by_name(log_dir, calls)
-    finally:
-        shutil.rmtree(log_dir, ignore_errors=True)
 
+    from atvla_jax.trace_summary import record
 
-def wall_p50_us(fn, calls: int) -> float:
-    import jax
-    import numpy as np
-    times = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e6)
+    def run():
+        for _ in range(calls):
+            jax.block_until_ready(fn())
+    return record(run, lambda trace: device_us_by_name(trace, calls))
 
 
 def run(args) -> dict:
@@ -181,6 +167,7 @@ def run(args) -> dict:
     import numpy as np
 
     from atvla_jax import config
+    from atvla_jax.serve_bench import time_calls
 
     device = jax.devices()[0]
     dtype = jnp.dtype({"bf16": "bfloat16", "f32": "float32"}[args.dtype])
@@ -205,7 +192,7 @@ def run(args) -> dict:
             try:
                 out = jax.block_until_ready(fn(inputs))
                 row["max_abs_err"] = float(jnp.max(jnp.abs(out.astype(jnp.float32) - exact)))
-                row["wall_p50_us"] = wall_p50_us(lambda: fn(inputs), args.calls)
+                row["wall_p50_us"] = float(np.median(time_calls(fn, [(inputs,)], 0, args.calls)[0]) * 1e6)
                 compiled.append((row, fn))
             except Exception as e:  # a tiling this backend rejects is reported, not fatal
                 row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"

@@ -37,6 +37,22 @@ def kernel_kind(name: str) -> str:
     return "other"
 
 
+def record(run, read):
+    """Call `run()` under `jax.profiler` (Perfetto trace into a temporary folder) and return `read(path)` of
+    the trace; the trace itself is deleted (it can be tens of MB)."""
+    import shutil
+    import tempfile
+
+    import jax
+    log_dir = tempfile.mkdtemp(prefix="atvla_trace_")
+    try:
+        with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+            run()
+        return read(find_trace(log_dir))
+    finally:
+        shutil.rmtree(log_dir, ignore_errors=True)
+
+
 def find_trace(log_dir: str) -> str:
     """The newest `perfetto_trace.json.gz` under `log_dir` (FileNotFoundError if there is none)."""
     found = glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
