@@ -13,6 +13,7 @@ from typing import NamedTuple
 TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "pallas")
 EXPERT_KERNELS = ("xla", "pallas")
+VISION_STEMS = ("linear", "conv")
 
 
 class Variant(NamedTuple):
@@ -45,6 +46,9 @@ class Config:
     # observation layout (docs/interfaces.md)
     action_dim: int = 14
     state_dim: int = 14
+    privileged_dim: int = 0  # > 0: the fast stream also reads obs["privileged"] [B, privileged_dim] (the
+    # target object's pose from the simulator; a diagnostic input, never available on a robot), concatenated to
+    # the state before the state encoder
     n_cameras: int = 3
     image_size: int = 32  # H = W of every camera
     n_pads: int = 4
@@ -54,6 +58,9 @@ class Config:
     max_text_tokens: int = 16  # instruction length L may be <= this
     # vision tower (per camera, shared weights): patch embedding + optional ViT + projector to slow width
     patch_size: int = 8
+    vision_stem: str = "linear"  # "linear": one dense map per p x p patch (ViT); "conv": `conv_stem`, a few 3x3
+    # convolutions down to the same token grid
+    stem_channels: int = 32  # first conv's channels of the conv stem (doubling at every stride-2 conv)
     vit_layers: int = 0
     vit_width: int = 128
     vit_heads: int = 4
@@ -101,6 +108,12 @@ class Config:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"variant={self.variant!r}: expected one of {sorted(VARIANTS)}")
+        if self.vision_stem not in VISION_STEMS:
+            raise ValueError(f"vision_stem={self.vision_stem!r}: expected one of {VISION_STEMS}")
+        if self.vision_stem == "conv" and self.patch_size & (self.patch_size - 1):
+            raise ValueError(f"vision_stem='conv' needs a power-of-2 patch_size, got {self.patch_size}")
+        if self.privileged_dim < 0:
+            raise ValueError(f"privileged_dim={self.privileged_dim} must be >= 0")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size={self.image_size} is not a multiple of patch_size={self.patch_size}")
         if self.vt_image_size % self.vt_patch:

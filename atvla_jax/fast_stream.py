@@ -21,7 +21,7 @@ from atvla_jax.tactile_gate import gate_active, tactile_gate
 def fast_tokens(params: dict, obs_fast: dict, cfg: Config):
     """State token, tactile token (or None) and contact logit (or None), each `[B, D]` / `[B]`."""
     with jax.named_scope("state_encoder"):
-        state_token = state_encoder(params["state_encoder"], obs_fast["state"], cfg)
+        state_token = state_encoder(params["state_encoder"], obs_fast["state"], cfg, obs_fast.get("privileged"))
     if not cfg.uses_touch:
         return state_token, None, None
     with jax.named_scope("tactile_encoder"):

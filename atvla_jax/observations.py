@@ -31,6 +31,8 @@ def select_slow(obs: dict, where: str = "obs") -> dict:
 
 def select_fast(obs: dict, cfg: Config, where: str = "obs") -> dict:
     out = {"state": _get(obs, ("state",), where)}
+    if cfg.privileged_dim:
+        out["privileged"] = _get(obs, ("privileged",), where)
     if cfg.uses_touch:
         out["tactile"] = {cfg.tactile_format: _get(obs, ("tactile", cfg.tactile_format), where)}
     return out
@@ -74,6 +76,8 @@ def check_slow(obs: dict, cfg: Config, where: str = "obs", batch: int | None = N
 
 def check_fast(obs: dict, cfg: Config, where: str = "obs", batch: int | None = None) -> int:
     b = _check(obs["state"], f"{where}['state']", (cfg.state_dim,), batch)
+    if cfg.privileged_dim:
+        _check(obs["privileged"], f"{where}['privileged']", (cfg.privileged_dim,), b)
     if cfg.uses_touch:
         fmt = cfg.tactile_format
         _check(obs["tactile"][fmt], f"{where}['tactile'][{fmt!r}]", cfg.tactile_shape(), b)

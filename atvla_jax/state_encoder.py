@@ -9,9 +9,12 @@ from atvla_jax.layers import init_mlp, mlp
 
 
 def init_state_encoder(key, cfg: Config) -> dict:
-    return init_mlp(key, cfg.state_dim, cfg.expert_width, cfg.expert_width)
+    return init_mlp(key, cfg.state_dim + cfg.privileged_dim, cfg.expert_width, cfg.expert_width)
 
 
-def state_encoder(params: dict, state: jax.Array, cfg: Config) -> jax.Array:
-    """Normalized state `[B, state_dim]` -> state token `[B, D_expert]`."""
+def state_encoder(params: dict, state: jax.Array, cfg: Config, privileged: jax.Array | None = None) -> jax.Array:
+    """Normalized state `[B, state_dim]` (and, when `cfg.privileged_dim`, the privileged object pose
+    `[B, privileged_dim]` concatenated to it) -> state token `[B, D_expert]`."""
+    if cfg.privileged_dim:
+        state = jnp.concatenate([state, privileged.astype(state.dtype)], axis=-1)
     return mlp(params, state.astype(jnp.dtype(cfg.dtype)))

@@ -1,4 +1,4 @@
-"""Vision encoder: patch embedding per camera, an optional ViT tower, projection, camera embeddings.
+"""Vision encoder: patch embedding (linear, or the conv stem) per camera, an optional ViT tower, projection, camera embeddings.
 
 Shared weights over cameras; which camera a token came from is told by a learned camera embedding.
 With `vit_layers == 0` (the sim configs) the patch embedding maps straight to the slow-stream width.
@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from atvla_jax.config import Config
+from atvla_jax.conv_stem import conv_stem, init_conv_stem
 from atvla_jax.layers import dense, init_dense, init_embedding, init_layer_norm, init_mlp, layer_norm, mlp
 from atvla_jax.transformer_block import init_transformer_stack, transformer_stack
 
@@ -20,8 +21,9 @@ def _tower_width(cfg: Config) -> int:
 def init_vision_encoder(key, cfg: Config) -> dict:
     kp, kpos, kcam, kvit, kproj = jax.random.split(key, 5)
     p, d = cfg.patch_size, _tower_width(cfg)
+    stem = init_conv_stem(kp, cfg, d) if cfg.vision_stem == "conv" else init_dense(kp, p * p * 3, d)
     params = {
-        "patch_embed": init_dense(kp, p * p * 3, d),
+        "stem" if cfg.vision_stem == "conv" else "patch_embed": stem,
         "position": init_embedding(kpos, cfg.tokens_per_camera, d),
         "camera": init_embedding(kcam, cfg.n_cameras, cfg.slow_width),
     }
@@ -45,8 +47,14 @@ def vision_encoder(params: dict, images: jax.Array, cfg: Config) -> jax.Array:
     """Camera images `[B, C, H, W, 3]` in [0, 1] -> image tokens `[B, C*N, slow_width]`."""
     dtype = jnp.dtype(cfg.dtype)
     b, c = images.shape[:2]
-    x = patchify(images.astype(dtype) * 2.0 - 1.0, cfg.patch_size)  # [B, C, N, p*p*3]
-    x = dense(params["patch_embed"], x) + params["position"].astype(dtype)  # [B, C, N, D]
+    x = images.astype(dtype) * 2.0 - 1.0
+    if cfg.vision_stem == "conv":
+        h, w = x.shape[2:4]
+        x = conv_stem(params["stem"], x.reshape(b * c, h, w, 3))  # [B*C, H/p, W/p, D]
+        x = x.reshape(b, c, cfg.tokens_per_camera, x.shape[-1])
+    else:
+        x = dense(params["patch_embed"], patchify(x, cfg.patch_size))  # [B, C, N, p*p*3] -> [B, C, N, D]
+    x = x + params["position"].astype(dtype)  # [B, C, N, D]
     if cfg.vit_layers:
         n, d = x.shape[2:]
         x = transformer_stack(params["vit"], x.reshape(b * c, n, d), None, cfg.vit_heads)

@@ -19,7 +19,7 @@ from envs_mjx import camera as camera_lib
 from envs_mjx import language
 from envs_mjx import scene as scene_lib
 from envs_mjx import tactile
-from envs_mjx.task import Handles, TaskSpec
+from envs_mjx.task import PRIVILEGED_DIM, Handles, TaskSpec
 
 CONTROL_DT = 0.04
 ACTION_DIM = 14
@@ -115,6 +115,14 @@ class Env:
       return {"images": out[0], "depth": out[1]}
     return {"images": out}
 
+  def privileged(self, m, d, params) -> jax.Array:
+    """[PRIVILEGED_DIM] float32: the task's privileged target poses (docs/tasks.md), world frame."""
+    p = jnp.asarray(self.spec.privileged(self.h, m, d, params), jnp.float32)
+    if p.shape != (PRIVILEGED_DIM,):
+      raise ValueError(f"task {self.spec.name!r}: privileged must have shape ({PRIVILEGED_DIM},), "
+                       f"got {p.shape}")
+    return p
+
   def observe(self, key, m, d, params) -> dict:
     touch = tactile.read(key, m, d, self.h.pad_geoms, scene_lib.PAD_HALF[:2], self.cfg.sensor)
     n = self.cfg.image_size
@@ -130,6 +138,8 @@ class Env:
         "tactile": touch,
         "contact": tactile.contact_label(touch["force6d"], self._pad_mask),
         "instruction": jnp.asarray(self.instruction_tokens)[params["instruction"]],
+        # Always there (a diagnostic input the model ignores unless asked): perception vs control.
+        "privileged": self.privileged(m, d, params),
     }
 
   # ---- reset / step -----------------------------------------------------------------------

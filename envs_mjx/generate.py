@@ -15,7 +15,8 @@ import sys
 
 import numpy as np
 
-FRAME_FIELDS = ("images", "state", "action", "force6d", "marker2d", "vt_image", "contact", "stage", "success")
+FRAME_FIELDS = ("images", "state", "action", "force6d", "marker2d", "vt_image", "contact", "privileged", "stage",
+                "success")
 
 
 def _shard_arrays(states, frames, task_id: int) -> dict:

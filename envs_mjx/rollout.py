@@ -38,7 +38,7 @@ def record_frame(state, action) -> dict:
   return {"images": to_uint8(obs["images"]), "state": obs["state"], "action": action,
           "force6d": obs["tactile"]["force6d"], "marker2d": obs["tactile"]["marker2d"],
           "vt_image": to_uint8(obs["tactile"]["vt_image"]), "contact": obs["contact"],
-          "stage": state.stage, "success": state.success}
+          "privileged": obs["privileged"], "stage": state.stage, "success": state.success}
 
 
 def episode(env: Env, key, blind: bool = False, record: Callable | None = record_frame,

@@ -16,6 +16,11 @@ import numpy as np
 
 from envs_mjx import scene as scene_lib
 
+# Size of obs["privileged"]: the largest task layout is 7 (single-arm: target xyz, grasp yaw as
+# (cos, sin), goal xy); bimanual tasks use 6 (two xyz). One fixed size lets one model read every
+# task; 8 leaves a zero slot rather than an odd width.
+PRIVILEGED_DIM = 8
+
 
 class Handles:
   """Static name -> id lookups on the compiled MjModel, plus the default per-geom colours."""
@@ -87,6 +92,10 @@ def _no_task_state(h):
   return {}
 
 
+def _no_privileged(h, m, d, params):
+  return jnp.zeros(PRIVILEGED_DIM, jnp.float32)
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TaskSpec:
   """One task. Required: name, stage_names, build, sample, init_qpos, stages, controller, sentences.
@@ -107,6 +116,10 @@ class TaskSpec:
   stages(h, m, d, params, task_state) -> (done_now [n_stages] bool, task_state): instantaneous
       sub-stage conditions from sim state; called once per control step after physics.
   controller(h) -> Controller.
+  privileged(h, m, d, params) -> [PRIVILEGED_DIM] float32: what the scripted controller reads from
+      privileged sim state to reach and grasp, in the world frame (obs["privileged"]; a diagnostic
+      input, never the hidden physical parameters). Layouts: `privileged_one_arm` /
+      `privileged_two_arms`. Default: zeros.
   """
 
   name: str
@@ -119,6 +132,7 @@ class TaskSpec:
   controller: Callable[..., Controller]
   apply: Callable[..., Any] = _identity_apply
   init_task_state: Callable[..., dict] = _no_task_state
+  privileged: Callable[..., jax.Array] = _no_privileged
   contact_stage: int | None = None
   acting_pads: tuple[bool, bool, bool, bool] = (False, False, True, True)
   horizon: int = 150
@@ -151,3 +165,24 @@ def step_towards(current, goal, max_step):
 def pad_normal(force6d):
   """[4] magnitude of each pad's normal force."""
   return jnp.linalg.norm(force6d[:, :3], axis=-1)
+
+
+def privileged_one_arm(pos, grasp_yaw, goal_xy=None):
+  """[PRIVILEGED_DIM] layout of a one-arm task: [x, y, z, cos yaw, sin yaw, goal x, goal y, 0].
+
+  pos [3]: the object (or handle) the gripper reaches; grasp_yaw: the folded yaw the controller
+  grasps with; goal_xy [2]: where the object goes (zeros where the task has none).
+  """
+  goal = jnp.zeros(2) if goal_xy is None else jnp.asarray(goal_xy)[:2]
+  yaw = jnp.asarray(grasp_yaw, jnp.float32)
+  out = jnp.concatenate([jnp.asarray(pos)[:3], jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]), goal])
+  return jnp.pad(out.astype(jnp.float32), (0, PRIVILEGED_DIM - out.shape[0]))
+
+
+def privileged_two_arms(left_pos, right_pos):
+  """[PRIVILEGED_DIM] layout of a bimanual task: [left xyz, right xyz, 0, 0].
+
+  left_pos / right_pos [3]: the objects the left / right gripper reaches first.
+  """
+  out = jnp.concatenate([jnp.asarray(left_pos)[:3], jnp.asarray(right_pos)[:3]]).astype(jnp.float32)
+  return jnp.pad(out, (0, PRIVILEGED_DIM - out.shape[0]))

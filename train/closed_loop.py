@@ -8,6 +8,7 @@ import os
 import time
 
 import envs_mjx
+import envs_mjx.tasks as tasks_lib
 from tqdm import tqdm
 
 from train.evaluate import EvalConfig, evaluate_task, make_rollout, touch_modes
@@ -40,7 +41,9 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                 continue
             t0 = time.perf_counter()
             rollout = make_rollout(env, lp.cfg, ecfg, lp.stats)
-            e["tasks"][task] = evaluate_task(rollout, lp.params, env, ti, ecfg, modes, progress=bar)
+            # demo-key resets are salted by the registry task id, as envs_mjx.generate salts them
+            index = tasks_lib.task_id(task) if ecfg.demo_seed is not None else ti
+            e["tasks"][task] = evaluate_task(rollout, lp.params, env, index, ecfg, modes, progress=bar)
             timings[f"{task}/{e['label']}"] = round(time.perf_counter() - t0, 1)
             os.makedirs(os.path.dirname(part), exist_ok=True)
             with open(part, "w") as f:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from train.augment import make_augment
 from train.optimizer import AdamWConfig
 
 
@@ -23,11 +24,29 @@ class TrainConfig:
     log_every: int = 10
     ckpt_every: int = 0       # 0: checkpoint only at the end of the stage
     freeze_slow: bool = False  # keep params["slow"] (the VLM stand-in) fixed; no backward through it
+    # Remedies for the copycat shortcut (train/ema.py, train/augment.py); 0 = off, the behaviour of runs
+    # from before they existed (a checkpoint whose train config lacks a field resumes as if it were 0).
+    ema_decay: float = 0.0     # EMA of the weights, decay warmed up as min(d, (1+s)/(10+s)); eval/fine-tune use it
+    aug_shift: int = 0         # random shift of each camera image by up to this many pixels (edge padding)
+    state_noise: float = 0.0   # std of Gaussian noise on the normalized state
+    state_dropout: float = 0.0  # probability per sample of zeroing the whole normalized state
+
+    def __post_init__(self):
+        checks = {"ema_decay": 0.0 <= self.ema_decay < 1.0, "aug_shift": self.aug_shift >= 0,
+                  "state_noise": self.state_noise >= 0.0, "state_dropout": 0.0 <= self.state_dropout < 1.0}
+        bad = [f"{k}={getattr(self, k)!r}" for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"TrainConfig: {', '.join(bad)} out of range (ema_decay and state_dropout in [0, 1), "
+                             "aug_shift and state_noise >= 0)")
 
     def adamw(self) -> AdamWConfig:
         return AdamWConfig(lr=self.lr, warmup_steps=self.warmup_steps, total_steps=self.steps,
                            min_lr_ratio=self.min_lr_ratio, b2=self.b2, weight_decay=self.weight_decay,
                            clip_norm=self.clip_norm)
+
+    def augment(self):
+        """The on-device batch augmentation of this config (train/augment.py), or None when all are off."""
+        return make_augment(shift=self.aug_shift, noise=self.state_noise, dropout=self.state_dropout)
 
 
 # Stage presets per model config. sim_small fits the 20-minute CPU budget of `python -m train.main`;

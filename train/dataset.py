@@ -48,9 +48,11 @@ class DemoDataset:
     """The episodes of the selected tasks, held in host memory (only the fields the model reads)."""
 
     def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", with_images: bool = True,
-                 relative_chunk: int = 0):
+                 relative_chunk: int = 0, privileged: bool = False, episodes: int | None = None):
         """`relative_chunk` H > 0: `self.stats` for relative actions (`train.action_space`), over every valid
-        frame's H-step chunk; 0: absolute actions."""
+        frame's H-step chunk; 0: absolute actions. `privileged`: also read obs["privileged"] (the simulator's
+        object pose, a diagnostic model input; demos written before it existed lack it). `episodes`: keep only the
+        first N episodes of each task (N = None: all), e.g. 16 for the "memorize" rung."""
         with open(os.path.join(root, "manifest.json")) as f:
             self.manifest = json.load(f)
         self.root = root
@@ -64,6 +66,9 @@ class DemoDataset:
         self.tactile_format = tactile_format
         fields = ["state", "action", "contact", "instruction", "task_id"] + (["images"] if with_images else [])
         fields += [tactile_format] if tactile_format else []
+        fields += ["privileged"] if privileged else []
+        if privileged and "privileged" not in self.manifest.get("fields", {}):
+            raise ValueError(f"{root} has no 'privileged' field (demos generated before it existed): generate them again")
         parts = {k: [] for k in fields}
         lengths = []
         for shard in self.manifest["shards"]:
@@ -78,10 +83,18 @@ class DemoDataset:
             raise ValueError(f"no shards for tasks {self.tasks} in {root}")
         self.data = {k: np.concatenate(v) for k, v in parts.items()}
         self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
+        if episodes is not None:
+            if episodes < 1:
+                raise ValueError(f"episodes={episodes}: expected >= 1 per task (or None for all)")
+            tid = self.data["task_id"]
+            keep = np.concatenate([np.flatnonzero(tid == t)[:episodes] for t in np.unique(tid)])
+            self.data = {k: v[keep] for k, v in self.data.items()}
+            self.length = self.length[keep]
         self.num_episodes, self.horizon = self.data["action"].shape[:2]
         valid = np.arange(self.horizon)[None, :] < self.length[:, None]
         actions = self._relative_chunks(relative_chunk) if relative_chunk else self.data["action"][valid]
-        self.stats = compute_stats(self.data["state"][valid], actions, relative_actions=bool(relative_chunk))
+        self.stats = compute_stats(self.data["state"][valid], actions, relative_actions=bool(relative_chunk),
+                                   privileged=self.data["privileged"][valid] if privileged else None)
         # task-balanced sampling: pick a task uniformly, then one of its episodes
         tid = self.data["task_id"]
         self._episodes_by_task = [np.flatnonzero(tid == t) for t in np.unique(tid)]
@@ -113,6 +126,9 @@ class DemoDataset:
         if "images" in d:
             slow["images"] = d["images"][ep, t]
         fast = {"state": normalize(d["state"][ep, fast_t], stats.state_mean, stats.state_std).astype(np.float32)}
+        if "privileged" in d:
+            fast["privileged"] = normalize(d["privileged"][ep, fast_t], stats.privileged_mean,
+                                           stats.privileged_std).astype(np.float32)
         if self.tactile_format:
             fast["tactile"] = {self.tactile_format: d[self.tactile_format][ep, fast_t]}
         actions = d["action"][ep[:, None], idx]

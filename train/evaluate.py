@@ -37,6 +37,8 @@ class EvalConfig:
     slow_ratio: int = 3    # fast calls per slow-stream call while the gate is active (dual-stream variants)
     dropout_p: float = 0.5
     seed: int = 1000
+    demo_seed: int | None = None  # set: reset episode i from the demo key of `envs_mjx.generate --seed demo_seed`
+    # (episode i of the demos, same scene) instead of a key drawn from `seed`: the "memorize" rung
 
 
 def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
@@ -47,25 +49,29 @@ def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
 
 
 def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
-    """jit(params, keys [B], keep_prob) -> (reached [B, n_stages] bool, diagnostics {name: [B]})."""
+    """jit(params, keys [B], reset_keys [B], keep_prob) -> (reached [B, n_stages] bool, diagnostics {name: [B]}).
+
+    The normalization stats enter as traced arguments, not constants, so two models of one config compile to
+    the same program (one compile per task and config, reused through the persistent compilation cache)."""
     horizon = ecfg.horizon or env.horizon
     n_exec = max(1, min(ecfg.exec_steps, cfg.chunk))
     ticks = max(1, horizon // n_exec)
     ratio = ecfg.slow_ratio if (cfg.dual_stream and cfg.uses_gate) else 1
-    s_mean, s_std = jnp.asarray(stats.state_mean), jnp.asarray(stats.state_std)
 
     def slow_inputs(obs):
         return {"images": obs["images"][None], "instruction": obs["instruction"][None]}
 
-    def fast_inputs(obs, keep):
-        inputs = {"state": normalize(obs["state"], s_mean, s_std)[None]}
+    def fast_inputs(obs, keep, stats):
+        inputs = {"state": normalize(obs["state"], stats.state_mean, stats.state_std)[None]}
+        if cfg.privileged_dim:
+            inputs["privileged"] = normalize(obs["privileged"], stats.privileged_mean, stats.privileged_std)[None]
         if cfg.uses_touch:
             fmt = cfg.tactile_format
             inputs["tactile"] = {fmt: (obs["tactile"][fmt] * keep)[None]}
         return inputs
 
-    def episode(params, key, keep_prob):
-        k_reset, key = jax.random.split(key)
+    def episode(params, arrays, key, k_reset, keep_prob):
+        stats = NormStats(**arrays, relative_actions=relative)
         s = env.reset(k_reset)
         cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: policy.slow_stream(params, slow_inputs(s.obs), cfg)))
         diag0 = {"gate_on": 0.0, "contact": 0.0, "gate_agrees": 0.0, "slow_calls": 0.0}
@@ -78,7 +84,7 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
             cache = jax.lax.cond(refresh, lambda: policy.slow_stream(params, slow_inputs(s.obs), cfg), lambda: cache)
             since = jnp.where(refresh, 1, since + 1)
             keep = (jax.random.uniform(k_drop) < keep_prob).astype(jnp.float32)
-            actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep), k_fast, cfg)
+            actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep, stats), k_fast, cfg)
             chunk = decode(actions[0], s.obs["state"], stats)  # [H, 14] absolute targets
             gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
             diag = {**diag, "slow_calls": diag["slow_calls"] + refresh}
@@ -100,7 +106,10 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
         diag = {k: v / (ticks if k == "slow_calls" else steps) for k, v in diag.items()}
         return reached, diag
 
-    return jax.jit(jax.vmap(episode, in_axes=(None, 0, None)))
+    relative = stats.relative_actions
+    arrays = {k: jnp.asarray(v) for k, v in stats._asdict().items() if k != "relative_actions" and v is not None}
+    rollout = jax.jit(jax.vmap(episode, in_axes=(None, None, 0, 0, None)))
+    return lambda params, keys, reset_keys, keep_prob: rollout(params, arrays, keys, reset_keys, keep_prob)
 
 
 def stage_counts(reached: np.ndarray) -> np.ndarray:
@@ -117,13 +126,22 @@ def summarize(reached: np.ndarray, stage_names, diag: dict) -> dict:
     return {"stages": stages, **{k: float(np.mean(v)) for k, v in diag.items()}}
 
 
-def episode_keys(seed: int, task_index: int, episodes: int, batch: int):
-    """Reset/policy keys per rollout call, identical across models and touch modes (paired comparison)."""
+def episode_keys(seed: int, task_index: int, episodes: int, batch: int, demo_seed: int | None = None):
+    """[(policy keys [batch], reset keys [batch])] per rollout call, identical across models and touch modes
+    (paired comparison). `demo_seed`: reset keys are the demos' (`envs_mjx.rollout.episode_keys(demo_seed, n,
+    salt=task_index)`, `task_index` then being the registry task id), so episode i replays demo i's scene."""
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_index)
     keys = jax.random.split(base, episodes)
+    split = jax.vmap(jax.random.split)(keys)  # [N, 2, 2]
+    resets, policy_keys = split[:, 0], split[:, 1]
+    if demo_seed is not None:
+        from envs_mjx.rollout import episode_keys as demo_keys
+        resets = demo_keys(demo_seed, episodes, task_index)
     pad = (-episodes) % batch
-    keys = jnp.concatenate([keys, keys[:pad]]) if pad else keys
-    return [keys[i:i + batch] for i in range(0, keys.shape[0], batch)]
+    if pad:
+        policy_keys = jnp.concatenate([policy_keys, policy_keys[:pad]])
+        resets = jnp.concatenate([resets, resets[:pad]])
+    return [(policy_keys[i:i + batch], resets[i:i + batch]) for i in range(0, policy_keys.shape[0], batch)]
 
 
 def evaluate_task(rollout, params, env, task_index: int, ecfg: EvalConfig, modes: dict, progress=None) -> dict:
@@ -131,8 +149,8 @@ def evaluate_task(rollout, params, env, task_index: int, ecfg: EvalConfig, modes
     out = {}
     for mode, keep in modes.items():
         reached, diags = [], []
-        for keys in episode_keys(ecfg.seed, task_index, ecfg.episodes, ecfg.batch):
-            r, d = jax.device_get(rollout(params, keys, jnp.float32(keep)))
+        for keys, resets in episode_keys(ecfg.seed, task_index, ecfg.episodes, ecfg.batch, ecfg.demo_seed):
+            r, d = jax.device_get(rollout(params, keys, resets, jnp.float32(keep)))
             reached.append(r)
             diags.append(d)
             if progress is not None:

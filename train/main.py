@@ -60,6 +60,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--relative-actions", action="store_true",
                    help="pretrain on pose targets relative to the current state (train.action_space); "
                         "fine-tuning inherits the choice from its init checkpoint")
+    g.add_argument("--ema", type=float, default=None, metavar="DECAY",
+                   help="keep an EMA of the weights with this decay (e.g. 0.999; warmed up as min(d, (1+s)/(10+s))); "
+                        "eval and fine-tuning then use the average (default: the preset, off)")
+    g.add_argument("--aug-shift", type=int, default=None, metavar="PIXELS",
+                   help="random shift of each camera image by up to this many pixels, edge-padded (default: off)")
+    g.add_argument("--state-noise", type=float, default=None, metavar="STD",
+                   help="std of Gaussian noise added to the normalized state in training (default: off)")
+    g.add_argument("--state-dropout", type=float, default=None, metavar="P",
+                   help="probability per sample of zeroing the whole normalized state in training (default: off)")
     g = p.add_argument_group("evaluation")
     g.add_argument("--models", nargs="+", default=None,
                    help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants; add `pretrain` "
@@ -71,6 +80,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--exec-steps", type=int, default=1, help="actions executed from each fresh chunk (1 = re-plan every step)")
     g.add_argument("--touch", nargs="+", default=None, choices=["with", "zeros", "dropout"],
                    help="touch conditions at inference (default: all three)")
+    g.add_argument("--eval-seed", type=int, default=None, metavar="S",
+                   help="seed of the closed-loop episodes (reset and policy keys; default: 1000 + --seed)")
+    g.add_argument("--on-demos", type=int, default=None, metavar="SEED",
+                   help="reset episode i from demo i's key of `envs_mjx.generate --seed SEED` (the training scenes: "
+                        "the memorize rung; policy keys still come from --eval-seed)")
     return p.parse_args(argv)
 
 
@@ -122,10 +136,15 @@ def _mesh(args):
 
 def _tcfg(args, stage: str, steps: int | None):
     from train.config import preset
-    over = {k: v for k, v in (("steps", steps), ("batch_size", args.batch), ("lr", args.lr), ("seed", args.seed)) if v is not None}
+    over = {k: v for k, v in (("steps", steps), ("batch_size", args.batch), ("lr", args.lr), ("seed", args.seed),
+                              ("ema_decay", args.ema), ("aug_shift", args.aug_shift), ("state_noise", args.state_noise),
+                              ("state_dropout", args.state_dropout)) if v is not None}
     if stage == "finetune" and args.train_slow:
         over["freeze_slow"] = False
-    return preset(args.config, stage, **over)
+    try:
+        return preset(args.config, stage, **over)
+    except ValueError as e:  # an out-of-range --ema / --state-dropout / ...
+        raise SystemExit(str(e)) from e
 
 
 def stage_pretrain(args, mesh) -> str:
@@ -165,15 +184,21 @@ def stage_finetune(args, mesh) -> list[str]:
     return outs
 
 
+def eval_config(args):
+    """The EvalConfig of the evaluation flags."""
+    from train.evaluate import EvalConfig
+    return EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
+                      exec_steps=args.exec_steps, seed=1000 + args.seed if args.eval_seed is None else args.eval_seed,
+                      demo_seed=args.on_demos)
+
+
 def stage_eval(args, models: list[str] | None = None) -> list[dict]:
     from train.closed_loop import evaluate_models
-    from train.evaluate import EvalConfig
     from train import policy
     if models is None:
         models = args.models or [f"finetune_{policy.make_config(args.config, v, args.format).variant}" for v in args.variant]
     paths = [os.path.join(args.run, m) if os.path.exists(os.path.join(args.run, m)) else m for m in models]
-    ecfg = EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
-                      exec_steps=args.exec_steps, seed=1000 + args.seed)
+    ecfg = eval_config(args)
     return evaluate_models(paths, args.eval_tasks, ecfg, os.path.join(args.run, "eval"), touch=args.touch,
                            progress=not args.no_progress)
 

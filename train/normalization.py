@@ -17,19 +17,24 @@ class NormStats(NamedTuple):
     action_mean: np.ndarray  # [14]
     action_std: np.ndarray   # [14]
     relative_actions: bool = False  # the action stats (and the policy's chunks) are `train.action_space` relative
+    privileged_mean: np.ndarray | None = None  # [P] of obs["privileged"], for models with cfg.privileged_dim
+    privileged_std: np.ndarray | None = None
 
     def to_json(self) -> dict:
-        out = {k: np.asarray(v, np.float64).tolist() for k, v in self._asdict().items() if k != "relative_actions"}
+        out = {k: np.asarray(v, np.float64).tolist() for k, v in self._asdict().items()
+               if k != "relative_actions" and v is not None}
         return {**out, "relative_actions": bool(self.relative_actions)}
 
     @classmethod
     def from_json(cls, d: dict) -> "NormStats":
-        arrays = {k: np.asarray(d[k], np.float32) for k in cls._fields if k != "relative_actions"}
+        arrays = {k: np.asarray(d[k], np.float32) for k in cls._fields if k != "relative_actions" and k in d}
         return cls(**arrays, relative_actions=bool(d.get("relative_actions", False)))
 
 
-def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool = False) -> NormStats:
-    """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only).
+def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool = False,
+                  privileged: np.ndarray | None = None) -> NormStats:
+    """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only), and of
+    `privileged` [..., P] when given.
 
     With `relative_actions`, `action` holds relative chunk steps (`train.action_space.to_relative`)."""
     def moments(x):
@@ -37,7 +42,9 @@ def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool 
         return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
     sm, ss = moments(state)
     am, ast = moments(action)
-    return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast, relative_actions=relative_actions)
+    pm, ps = moments(privileged) if privileged is not None else (None, None)
+    return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast, relative_actions=relative_actions,
+                     privileged_mean=pm, privileged_std=ps)
 
 
 def normalize(x, mean, std):

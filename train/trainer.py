@@ -4,7 +4,8 @@ Run-folder layout of a stage `OUT/`:
   config.json      model config, train config, tasks, dataset
   metrics.jsonl    one line per logged step (loss, action_loss, gate_*, lr, grad_norm, wall_s, samples_per_s)
   ckpt/step_N/     arrays.npz + meta.json (checkpoint.py); meta.extra holds model_config, train_config,
-                   norm_stats, tokenizer, tasks
+                   norm_stats, tokenizer, tasks. With `ema_decay` > 0 the npz also holds `ema/...`, the
+                   weight average (train/ema.py), which `load_policy` returns by default.
 """
 from __future__ import annotations
 
@@ -27,12 +28,16 @@ from train.train_state import TrainState
 from train.train_step import make_train_step
 
 
+WEIGHTS = ("auto", "ema", "params")
+
+
 @dataclasses.dataclass(frozen=True)
 class LoadedPolicy:
     params: dict
     cfg: policy.Config
     stats: NormStats
     meta: dict
+    weights: str = "params"  # which leaves `params` holds: "ema" (the weight average) or "params" (the raw ones)
 
 
 def _math_fields(train_config: dict) -> dict:
@@ -40,8 +45,25 @@ def _math_fields(train_config: dict) -> dict:
     return {k: v for k, v in train_config.items() if k not in ("log_every", "ckpt_every")}
 
 
-def load_policy(path: str) -> LoadedPolicy:
-    """Params, model config and normalization stats of a checkpoint folder (or of a stage's latest)."""
+def _with_defaults(train_config: dict) -> dict:
+    """A checkpoint's train config with the fields added since it was written at their defaults (which
+    are the old behaviour: every option added to TrainConfig is off by default)."""
+    return {**dataclasses.asdict(TrainConfig()), **train_config}
+
+
+def has_ema(meta: dict) -> bool:
+    """Whether the checkpoint of `meta` holds a weight EMA (`ema/...` leaves)."""
+    return any(k.startswith("ema/") for k in meta.get("leaves", {}))
+
+
+def load_policy(path: str, weights: str = "auto") -> LoadedPolicy:
+    """Params, model config and normalization stats of a checkpoint folder (or of a stage's latest).
+
+    `weights`: "auto" = the weight EMA when the checkpoint has one, else the raw params; "ema" (an error
+    without one); "params" = the raw params. `LoadedPolicy.weights` says which came back.
+    """
+    if weights not in WEIGHTS:
+        raise ValueError(f"weights={weights!r}: expected one of {WEIGHTS}")
     if os.path.isdir(os.path.join(path, "ckpt")):
         path = os.path.join(path, "ckpt")
     if not os.path.exists(os.path.join(path, "meta.json")):
@@ -52,8 +74,13 @@ def load_policy(path: str) -> LoadedPolicy:
     meta = checkpoint.read_meta(path)
     cfg = policy.config_from_json(meta["extra"]["model_config"])
     template = jax.eval_shape(lambda: policy.init_params(jax.random.PRNGKey(0), cfg))
-    params, meta = checkpoint.restore(path, template, prefix="params")
-    return LoadedPolicy(params=params, cfg=cfg, stats=NormStats.from_json(meta["extra"]["norm_stats"]), meta=meta)
+    if weights == "auto":
+        weights = "ema" if has_ema(meta) else "params"
+    elif weights == "ema" and not has_ema(meta):
+        raise checkpoint.CheckpointError(f"checkpoint {path} has no weight EMA (trained with ema_decay 0)")
+    params, meta = checkpoint.restore(path, template, prefix=weights)
+    return LoadedPolicy(params=params, cfg=cfg, stats=NormStats.from_json(meta["extra"]["norm_stats"]), meta=meta,
+                        weights=weights)
 
 
 def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDataset, mesh, *,
@@ -62,7 +89,8 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     """Train `cfg` on `dataset` for `tcfg.steps` (resuming from `out/ckpt` when present).
 
     `init_from`: pretrained weights copied into every matching leaf (new tactile/gate leaves fresh) and
-    its normalization stats reused. `until` stops early after that step (the schedule stays tcfg.steps).
+    its normalization stats reused; `load_policy` gives the init checkpoint's EMA when it has one. `until`
+    stops early after that step (the schedule stays tcfg.steps).
     """
     sharding.check_batch_size(tcfg.batch_size, mesh)
     os.makedirs(out, exist_ok=True)
@@ -75,7 +103,7 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
         params, report = policy.init_params(k_init, cfg), None
     trainable = policy.trainable_mask(params, tcfg.freeze_slow)
     optimizer = adamw(tcfg.adamw(), trainable)
-    state = TrainState.create(params, optimizer, k_state)
+    state = TrainState.create(params, optimizer, k_state, ema=tcfg.ema_decay > 0)
     extra = {"model_config": policy.config_to_json(cfg), "train_config": dataclasses.asdict(tcfg),
              "norm_stats": stats.to_json(), "tokenizer": dataset.manifest.get("tokenizer", {}),
              "tasks": dataset.tasks, "stage_names": dataset.manifest.get("stage_names", {})}
@@ -85,7 +113,7 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
         meta = checkpoint.read_meta(last)
         checkpoint.check_extra(meta, "model_config", extra["model_config"], last)
         checkpoint.check_extra(meta, "train_config", _math_fields(extra["train_config"]), last,
-                               got=_math_fields(meta["extra"].get("train_config", {})))
+                               got=_math_fields(_with_defaults(meta["extra"].get("train_config", {}))))
         state, _ = checkpoint.restore(last, state)
         resumed = NormStats.from_json(meta["extra"]["norm_stats"])
         if resumed.relative_actions != stats.relative_actions:
@@ -96,6 +124,7 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump({**extra, "dataset": dataset.root, "devices": mesh.size,
                    "init": None if report is None else {k: len(v) for k, v in report.items()},
+                   "init_weights": None if init_from is None else init_from.weights,
                    "fresh_leaves": None if report is None else report["fresh"]}, f, indent=1)
 
     start = int(state.step)
@@ -103,7 +132,8 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     state = sharding.put_replicated(state, mesh)
     if start >= stop:
         return state, stats
-    step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg), optimizer, mesh, trainable)
+    step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg), optimizer, mesh, trainable,
+                              augment=tcfg.augment(), ema_decay=tcfg.ema_decay)
     make_batch = lambda step: dataset.sample(np.random.default_rng([tcfg.seed, step]), tcfg.batch_size,
                                              cfg.chunk, cfg.dual_stream, stats)
     batches = prefetch(make_batch, range(start, stop), lambda b: sharding.put_batch(b, mesh))

@@ -5,6 +5,10 @@ slide joint that opens towards the robot (-y) and a bar handle standing 3.5 cm o
 The instruction names the drawer by colour. Hidden physics (mild; non-contact-rich control):
 the target drawer's slide damping and friction loss. Sub-stages: grasp handle (both right pads
 touch the target handle) -> open (drawer pulled out >= 9 of its 12 cm).
+
+Privileged observation (`privileged`, world frame): [target handle centre xyz (live), cos 0 = 1,
+sin 0 = 0 (the controller grasps at zero yaw), xy the controller pulls the handle to (the closed
+handle's xy moved TRAVEL - 5 mm towards the robot), 0].
 """
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import language, scripted, tactile
-from envs_mjx.task import Controller, TaskSpec, pad_normal, uniform
+from envs_mjx.task import Controller, TaskSpec, pad_normal, privileged_one_arm, uniform
 
 CAB_HALF = (0.08, 0.08, 0.065)
 TRAVEL = 0.12
@@ -139,7 +143,18 @@ def controller(h):
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
 
 
+def _pulled_xy(params):
+  """Where the controller pulls the handle to: the closed handle (from the cabinet pose), pulled out."""
+  cab = params["cab_xy"][params["target"]]
+  return jnp.stack([cab[0], cab[1] - CAB_HALF[1] - HANDLE_OFF - TRAVEL + 0.005])
+
+
+def privileged(h, m, d, params):
+  """The target handle and where it is pulled to (the controller's grasp yaw is always 0)."""
+  return privileged_one_arm(_handle_pos(h, d, params), 0.0, _pulled_xy(params))
+
+
 SPEC = TaskSpec(
     name="open_drawer", stage_names=("grasp_handle", "open"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, stages=stages, controller=controller,
-    contact_stage=None, acting_pads=(False, False, True, True), horizon=110)
+    privileged=privileged, contact_stage=None, acting_pads=(False, False, True, True), horizon=110)

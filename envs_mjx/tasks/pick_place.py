@@ -5,6 +5,9 @@ plates of other colours. The instruction names the target by colour and type and
 colour. Hidden physics (mild; the task is the non-contact-rich control): object mass and pad
 friction. Sub-stages: grasp (target lifted >= 3 cm while both right pads touch it) -> place
 (target resting inside the named plate, released).
+
+Privileged observation (`privileged`, world frame): [target object centre xyz (live), cos, sin of
+the folded grasp yaw the controller uses, named plate centre xy, 0].
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import language, scripted, tactile
-from envs_mjx.task import Controller, TaskSpec, pad_normal, set_free, uniform
+from envs_mjx.task import Controller, TaskSpec, pad_normal, privileged_one_arm, set_free, uniform
 
 OBJECTS = ("cube", "ball", "bar")
 REST_Z = np.array([0.02, 0.02, 0.015], np.float32)  # resting height of each object's centre
@@ -163,7 +166,13 @@ def controller(h):
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
 
 
+def privileged(h, m, d, params):
+  """The target, its grasp yaw and the named plate: what the controller reaches and places with."""
+  return privileged_one_arm(_target_pos(h, d, params), _grasp_yaw(params),
+                            params["plate_xy"][params["plate"]])
+
+
 SPEC = TaskSpec(
     name="pick_place", stage_names=("grasp", "place"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, stages=stages, controller=controller,
-    contact_stage=None, acting_pads=(False, False, True, True), horizon=120)
+    privileged=privileged, contact_stage=None, acting_pads=(False, False, True, True), horizon=120)

@@ -16,6 +16,11 @@ consecutive control steps, and never above F_MAX = 10.5 N; forces sampled once p
 control step) -> place (stamp resting on the tray, released).
 Blind twin: its nominal touch assumes the nominal pad (2200 N/m, no offset), so it presses to
 the depth that would give 7 N on the nominal pad and holds there.
+
+Privileged observation (`privileged`, world frame; one arm: the left gripper never moves):
+[stamp body origin xyz (base centre, live), cos, sin of the stamp's yaw folded to [-pi/4, pi/4)
+(the controller's grasp yaw), target square centre xy, 0]. The tray xy is left out: the tray is
+unique and grey, nothing to ground; the pad's hidden stiffness and height offset never enter.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import language, scripted, tactile
-from envs_mjx.task import Controller, TaskSpec, pad_normal, set_free, uniform
+from envs_mjx.task import Controller, TaskSpec, pad_normal, privileged_one_arm, set_free, uniform
 
 F_LO, F_HI, F_MAX = 6.0, 8.0, 10.5  # N
 F_TARGET = 0.5 * (F_LO + F_HI)
@@ -170,6 +175,11 @@ def press_estimate(force6d, tare):
   return tare - pad_axial(force6d)
 
 
+def _grasp_yaw(h, d):
+  """The stamp's yaw folded by its quarter-turn symmetry: the yaw the gripper grasps with."""
+  return scripted.wrap_yaw_sym(scripted.quat_yaw(d.xquat[h.body("stamp")]), np.pi / 2)
+
+
 def controller(h):
   def init(state):
     return scripted.init_cstate(tare=jnp.zeros(()), z=jnp.zeros(()), settled=jnp.zeros((), jnp.int32))
@@ -177,7 +187,7 @@ def controller(h):
   def act(c, state, force6d):
     d, params = state.data, state.params
     p = d.xpos[h.body("stamp")]
-    yaw = scripted.wrap_yaw_sym(scripted.quat_yaw(d.xquat[h.body("stamp")]), np.pi / 2)
+    yaw = _grasp_yaw(h, d)
     sq = params["square_xy"][params["target"]]
     tray = params["tray_xy"]
     base = c["cmd"]
@@ -231,7 +241,13 @@ def controller(h):
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
 
 
+def privileged(h, m, d, params):
+  """The stamp, its grasp yaw and the named square: what the controller reaches and presses on."""
+  return privileged_one_arm(d.xpos[h.body("stamp")], _grasp_yaw(h, d), params["square_xy"][params["target"]])
+
+
 SPEC = TaskSpec(
     name="stamp", stage_names=("grasp", "stamp", "place"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, init_task_state=init_task_state, stages=stages,
-    controller=controller, contact_stage=1, acting_pads=(False, False, True, True), horizon=200)
+    controller=controller, privileged=privileged, contact_stage=1, acting_pads=(False, False, True, True),
+    horizon=200)

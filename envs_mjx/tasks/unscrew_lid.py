@@ -20,6 +20,10 @@ Scripted controller: reach and grasp from privileged poses; then turn the grippe
 small increments. With touch it pauses and tightens whenever the ratio exceeds SLIP_RATIO
 (never beyond 0.75 F_CRUSH). The blind twin assumes the nominal lid (the loosest one, which its
 light starting grip turns), so it never tightens and stiff lids slip in its grip.
+
+Privileged observation (`privileged`, world frame): [target jar centre xyz (where the left
+gripper holds it), its lid centre xyz (where the right gripper grips), 0, 0]. The hidden lid
+friction and pad-lid friction never enter.
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import scripted, tactile
-from envs_mjx.task import Controller, TaskSpec, uniform
+from envs_mjx.task import Controller, TaskSpec, privileged_two_arms, uniform
 from envs_mjx.tasks import _bimanual as bm
 
 JAR_HALF = (0.035, 0.035, 0.05)
@@ -175,8 +179,13 @@ def controller(h):
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
 
 
+def privileged(h, m, d, params):
+  """The jar the left gripper holds and the lid the right grips (live poses)."""
+  return privileged_two_arms(d.geom_xpos[h.geom("jar")], d.geom_xpos[h.geom("jar_lid")])
+
+
 SPEC = TaskSpec(
     name="unscrew_lid", stage_names=("left_grasp", "right_grasp", "rotate"), sentences=SENTENCES,
     build=build, sample=sample, apply=apply, init_qpos=init_qpos, init_task_state=init_task_state,
-    stages=stages, controller=controller, contact_stage=2, acting_pads=(False, False, True, True),
-    horizon=150)
+    stages=stages, controller=controller, privileged=privileged, contact_stage=2,
+    acting_pads=(False, False, True, True), horizon=150)

@@ -19,6 +19,10 @@ heading that starts at the nominal (straight, +x) track. With touch, the lateral
 tab puts on the right pads steers it: the heading turns and the gripper gives way towards the
 force, so it follows the arc. The blind twin feels the nominal straight track (no lateral load),
 so it pulls straight on and jams where the real track curves away.
+
+Privileged observation (`privileged`, world frame): [target bag's fin centre xyz (the left
+grasp), zipper tab centre xyz (the right grasp; live, so during the pull it traces the track as
+the cameras would see the tab move), 0, 0]. The track's heading, curvature and drag never enter.
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import scripted, tactile
-from envs_mjx.task import Controller, TaskSpec, uniform
+from envs_mjx.task import Controller, TaskSpec, privileged_two_arms, uniform
 from envs_mjx.tasks import _bimanual as bm
 
 BAG_HALF = (0.15, 0.07, 0.015)
@@ -204,8 +208,13 @@ def controller(h):
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
 
 
+def privileged(h, m, d, params):
+  """The fin the left gripper holds and the tab the right pulls (what the controller reaches for)."""
+  return privileged_two_arms(d.geom_xpos[h.geom("bag_fin")], d.geom_xpos[h.geom("zip_tab")])
+
+
 SPEC = TaskSpec(
     name="unzip_bag", stage_names=("left_grasp", "right_grasp", "unzip_half", "unzip_full"),
     sentences=SENTENCES, build=build, sample=sample, apply=apply, init_qpos=init_qpos,
-    init_task_state=init_task_state, stages=stages, controller=controller, contact_stage=2,
-    acting_pads=(False, False, True, True), horizon=180)
+    init_task_state=init_task_state, stages=stages, controller=controller, privileged=privileged,
+    contact_stage=2, acting_pads=(False, False, True, True), horizon=180)

@@ -22,6 +22,10 @@ circle around the belly centre; with touch an admittance loop moves the sponge a
 normal to hold the pad-measured press force at F_TARGET. The blind twin assumes the nominal
 radius R0 (it feels the force a nominal belly would give at its commanded depth), so it presses
 at the nominal depth: too hard on a larger vase, not at all on a smaller one.
+
+Privileged observation (`privileged`, world frame): [target vase neck centre xyz (live: the vase
+slides; 5 mm below where the left gripper holds it), sponge body origin xyz (the handle centre,
+live), 0, 0]. The hidden belly radius and foam friction never enter.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import scripted, tactile
-from envs_mjx.task import Controller, TaskSpec, set_free, uniform
+from envs_mjx.task import Controller, TaskSpec, privileged_two_arms, set_free, uniform
 from envs_mjx.tasks import _bimanual as bm
 
 R0, DR = 0.05, 0.005  # belly radius nominal and hidden range (+-)
@@ -221,8 +225,13 @@ def controller(h):
   return Controller(init=init, act=act, nominal_touch=nominal_touch)
 
 
+def privileged(h, m, d, params):
+  """The neck the left gripper steadies and the sponge the right picks up (live poses)."""
+  return privileged_two_arms(d.geom_xpos[h.geom("vase_neck")], d.xpos[h.body("sponge")])
+
+
 SPEC = TaskSpec(
     name="wipe_vase", stage_names=("left_grasp", "right_grasp", "wipe_half", "wipe_full"),
     sentences=SENTENCES, build=build, sample=sample, apply=apply, init_qpos=init_qpos,
-    init_task_state=init_task_state, stages=stages, controller=controller, contact_stage=2,
-    acting_pads=(False, False, True, True), horizon=190)
+    init_task_state=init_task_state, stages=stages, controller=controller, privileged=privileged,
+    contact_stage=2, acting_pads=(False, False, True, True), horizon=190)

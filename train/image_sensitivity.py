@@ -1,0 +1,99 @@
+"""How much the actions depend on the images: the image-swap test, beside the noise it is compared with.
+
+On a batch of demo frames, the action chunk is sampled three times with the same state (and touch):
+  own     = fast(slow(images_i, instruction_i), state_i, noise)
+  swapped = fast(slow(images_j, instruction_i), state_i, noise)     j = another frame of the batch (roll by 1)
+  renoise = fast(slow(images_i, instruction_i), state_i, noise')
+and the mean per-step position difference of the right and left grippers is reported in mm:
+`image_mm` = |own - swapped|, `noise_mm` = |own - renoise|. A policy that reads its cameras has `image_mm`
+of the order of the spread of the demos' chunks (`target_mm`: |target_i - target_j| of the same pairs); a
+"copycat" policy that predicts from the state alone has `image_mm` ~ 0. `cache_change` is the relative
+norm of the change of the SlowCache keys and values under the swap, `image_change` that of the images.
+
+    python -m train.image_sensitivity --model RUN/pretrain --demos DIR [--frames 64] [--json PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train import policy
+from train.normalization import NormStats
+
+POS_DIMS = np.array([0, 1, 2, 7, 8, 9])  # x, y, z of the left and right grippers in the 14-D action
+
+
+def _rel(a, b) -> jax.Array:
+    return jnp.linalg.norm((a - b).ravel()) / jnp.maximum(jnp.linalg.norm(b.ravel()), 1e-12)
+
+
+def _pos_mm(delta_norm: jax.Array, stats: NormStats) -> jax.Array:
+    """Normalized chunk differences `[B, H, 14]` -> mean gripper-position distance in mm (per arm, then mean)."""
+    d = delta_norm[..., POS_DIMS] * jnp.asarray(stats.action_std)[POS_DIMS]  # metres (relative or absolute alike)
+    d = d.reshape(*d.shape[:-1], 2, 3)
+    return 1000.0 * jnp.mean(jnp.linalg.norm(d, axis=-1))
+
+
+def _measure(params, batch, key, cfg, stats):
+    slow, fast = batch["slow"], batch["fast"]
+    swapped = {**slow, "images": jnp.roll(slow["images"], 1, axis=0)}
+    k1, k2 = jax.random.split(key)
+    cache = policy.model.slow_stream(params, slow, cfg)
+    cache_sw = policy.model.slow_stream(params, swapped, cfg)
+    own, _ = policy.model.fast_stream(params, cache, fast, k1, cfg)
+    sw, _ = policy.model.fast_stream(params, cache_sw, fast, k1, cfg)
+    re, _ = policy.model.fast_stream(params, cache, fast, k2, cfg)
+    target = batch["actions"]
+    return {
+        "image_mm": _pos_mm(own - sw, stats),
+        "noise_mm": _pos_mm(own - re, stats),
+        "target_mm": _pos_mm(target - jnp.roll(target, 1, axis=0), stats),
+        "error_mm": _pos_mm(own - target, stats),
+        "cache_change": 0.5 * (_rel(cache_sw.keys, cache.keys) + _rel(cache_sw.values, cache.values)),
+        "image_change": _rel(swapped["images"], slow["images"]),
+    }
+
+
+def image_sensitivity(params, batch: dict, key, cfg: policy.Config, stats: NormStats) -> dict:
+    """The swap test on a model batch (`train.dataset.to_model_batch` of a `DemoDataset.sample`); floats."""
+    return {k: float(v) for k, v in jax.device_get(_measure(params, batch, key, cfg, stats)).items()}
+
+
+def probe_batch(dataset, frames: int, cfg: policy.Config, stats: NormStats, seed: int = 12345) -> dict:
+    """A fixed batch of `frames` demo frames (its own rng, so it never depends on the training batches)."""
+    from train.dataset import to_model_batch
+    host = dataset.sample(np.random.default_rng(seed), frames, cfg.chunk, False, stats)
+    return to_model_batch(jax.tree.map(jnp.asarray, host))
+
+
+def main(argv=None) -> int:
+    from train.dataset import DemoDataset
+    from train.trainer import load_policy
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="stage folder or checkpoint")
+    p.add_argument("--demos", required=True, help="demo folder (held-out demos for a held-out measure)")
+    p.add_argument("--tasks", nargs="+", default=None)
+    p.add_argument("--frames", type=int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    lp = load_policy(a.model)
+    ds = DemoDataset(a.demos, tasks=a.tasks or lp.meta["extra"].get("tasks"),
+                     tactile_format=lp.cfg.tactile_format if lp.cfg.uses_touch else None)
+    batch = probe_batch(ds, a.frames, lp.cfg, lp.stats, seed=a.seed)
+    out = image_sensitivity(lp.params, batch, jax.random.PRNGKey(a.seed), lp.cfg, lp.stats)
+    out.update(model=a.model, demos=a.demos, frames=a.frames, step=lp.meta.get("step"))
+    print(json.dumps(out, indent=1))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
