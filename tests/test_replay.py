@@ -25,7 +25,7 @@ def demos(tmp_path_factory):
 def test_replay_reproduces_the_recorded_demos(demos):
     r = replay.replay_task(demos, TASK)
     assert r["episodes"] == EPISODES and r["horizon"] == HORIZON and r["seed"] == SEED
-    assert r["max_state_abs_diff"] <= 1e-5, r["state_max_abs_diff"]
+    assert r["nonfinite_episodes"] == [] and r["max_state_abs_diff"] <= 1e-5, r["state_max_abs_diff"]
     assert r["flag_mismatch_frames"] == [0] * EPISODES
     _, demo, _ = replay.load_demos(demos, TASK)
     flags = demo["success"]

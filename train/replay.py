@@ -21,7 +21,13 @@ of counts per sub-stage:
   exact these are the scripted episodes' final flags, the number a closed-loop eval at the demos'
   horizon (`--on-demos`) should be held against.
 Determinism: per episode, the max |replayed - recorded| measured state over all frames, and the
-number of frames whose flags differ. A stage counts when it and all earlier ones were reached
+number of frames whose flags differ. The env is deterministic (regenerating the demos gives the same
+bits), but the replay is a different XLA program (no controller in it), and XLA may round it
+differently (fusion, FMA contraction): the states agree bit for bit in small batches, while at the
+64-wide batches of the 128-episode demos about half the episodes pick up ulp-sized differences from
+mid-episode on (pick_place: frames 36-70), which contact dynamics grow to mm, rarely to a non-finite state. So a replay success
+rate measures the demo actions under float-level perturbation, and episodes whose replay went
+non-finite are listed. A stage counts when it and all earlier ones were reached
 (`train.evaluate.summarize`, the eval tables' convention); 95% Wilson intervals.
 """
 from __future__ import annotations
@@ -117,7 +123,9 @@ def replay_task(demos_dir: str, task: str, episodes: int | None = None) -> dict:
     Returns {"task", "episodes", "horizon", "seed", "task_id", "stage_names", "scripted", "replay",
     "replay_final" (each a list of {"name", "successes", "episodes", "rate", "ci95"} per sub-stage), "ratio"
     [n_stages] (replay / scripted successes, None where scripted has none), "state_max_abs_diff" [n] per
-    episode, "max_state_abs_diff", "flag_mismatch_frames" [n] per episode, "seconds"} (module docstring).
+    episode (None where the replayed state went non-finite), "max_state_abs_diff" (over the finite ones),
+    "exact_episodes" (bit-identical states), "nonfinite_episodes" [indices], "flag_mismatch_frames" [n] per
+    episode, "seconds"} (module docstring).
     """
     from envs_mjx.rollout import episode_keys
     from train.evaluate import summarize
@@ -135,12 +143,15 @@ def replay_task(demos_dir: str, task: str, episodes: int | None = None) -> dict:
     replay = summarize(frames["success"][:, -1], stage_names, {})["stages"]
     replay_final = summarize(final, stage_names, {})["stages"]
     state_diff = np.abs(frames["state"].astype(np.float64) - demo["state"]).max(axis=(1, 2))
+    blown_up = ~np.isfinite(state_diff)  # the replayed physics went non-finite (the demos' state never is)
     mismatch = np.any(frames["success"] != recorded, axis=-1).sum(-1)
     return {"task": task, "episodes": n, "horizon": int(demo["action"].shape[1]), "seed": manifest["seed"],
             "task_id": tid, "stage_names": stage_names, "scripted": scripted, "replay": replay,
             "replay_final": replay_final,
             "ratio": [r["successes"] / s["successes"] if s["successes"] else None for r, s in zip(replay, scripted)],
-            "state_max_abs_diff": state_diff.tolist(), "max_state_abs_diff": float(state_diff.max()),
+            "state_max_abs_diff": [None if b else float(x) for x, b in zip(state_diff, blown_up)],
+            "max_state_abs_diff": float(state_diff[~blown_up].max(initial=0.0)),
+            "exact_episodes": int(np.sum(state_diff == 0)), "nonfinite_episodes": np.flatnonzero(blown_up).tolist(),
             "flag_mismatch_frames": mismatch.astype(int).tolist(), "seconds": round(time.perf_counter() - t0, 1)}
 
 
@@ -159,10 +170,12 @@ def markdown_table(results: list[dict]) -> str:
                          f"{'n/a' if ratio is None else f'{ratio:.3f}'} | {_cell(f)} |")
     lines.append("")
     for r in results:
-        bad = sum(m > 0 for m in r["flag_mismatch_frames"])
-        lines.append(f"- {r['task']}: {r['episodes']} episodes x {r['horizon']} steps (seed {r['seed']}); max |replayed - "
-                     f"recorded state| = {r['max_state_abs_diff']:.3g}; episodes with any flag differing: {bad}; "
-                     f"{r['seconds']:.0f} s")
+        flags = [i for i, m in enumerate(r["flag_mismatch_frames"]) if m > 0]
+        far = sum(d is not None and d > 1e-3 for d in r["state_max_abs_diff"])
+        lines.append(f"- {r['task']}: {r['episodes']} episodes x {r['horizon']} steps (seed {r['seed']}); replayed state "
+                     f"bit-identical in {r['exact_episodes']}, > 1 mm/mrad off in {far}, max |replayed - recorded| = "
+                     f"{r['max_state_abs_diff']:.3g} over the finite ones; non-finite: {r['nonfinite_episodes'] or 'none'}; "
+                     f"flags differ in episodes {flags or 'none'}; {r['seconds']:.0f} s")
     return "\n".join(lines)
 
 
