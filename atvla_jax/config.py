@@ -14,6 +14,8 @@ TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "pallas")
 EXPERT_KERNELS = ("xla", "pallas")
 VISION_STEMS = ("linear", "conv")
+GRIP_DIMS = (6, 13)  # the grip entries of the 14-D state (per arm: x, y, z, rx, ry, rz, grip)
+PROPRIO = {"full": None, "grip": GRIP_DIMS, "none": ()}  # state dims the state encoder reads (None = all)
 
 
 class Variant(NamedTuple):
@@ -46,6 +48,10 @@ class Config:
     # observation layout (docs/interfaces.md)
     action_dim: int = 14
     state_dim: int = 14
+    proprio: str = "full"  # which state dims the state encoder reads: "full" (all 14), "grip" (the two grip
+    # dims only: the arm poses enter through the cameras alone) or "none" (a learned constant state token).
+    # Fewer dims close the copycat shortcut: a demo's pose trajectory identifies the episode, so a policy
+    # that reads the poses can fit its demos without looking (docs/results.md, "Policies that learn")
     privileged_dim: int = 0  # > 0: the fast stream also reads obs["privileged"] [B, privileged_dim] (the
     # target object's pose from the simulator; a diagnostic input, never available on a robot), concatenated to
     # the state before the state encoder
@@ -112,6 +118,8 @@ class Config:
             raise ValueError(f"vision_stem={self.vision_stem!r}: expected one of {VISION_STEMS}")
         if self.vision_stem == "conv" and self.patch_size & (self.patch_size - 1):
             raise ValueError(f"vision_stem='conv' needs a power-of-2 patch_size, got {self.patch_size}")
+        if self.proprio not in PROPRIO:
+            raise ValueError(f"proprio={self.proprio!r}: expected one of {tuple(PROPRIO)}")
         if self.privileged_dim < 0:
             raise ValueError(f"privileged_dim={self.privileged_dim} must be >= 0")
         if self.image_size % self.patch_size:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.config import Config
+from atvla_jax.config import PROPRIO, Config
 from atvla_jax.layers import init_mlp, mlp
 
 
@@ -13,8 +13,11 @@ def init_state_encoder(key, cfg: Config) -> dict:
 
 
 def state_encoder(params: dict, state: jax.Array, cfg: Config, privileged: jax.Array | None = None) -> jax.Array:
-    """Normalized state `[B, state_dim]` (and, when `cfg.privileged_dim`, the privileged object pose
+    """Normalized state `[B, state_dim]` (only the dims of `cfg.proprio`; and, when `cfg.privileged_dim`, the privileged object pose
     `[B, privileged_dim]` concatenated to it) -> state token `[B, D_expert]`."""
+    dims = PROPRIO[cfg.proprio]
+    if dims is not None:  # the other dims read as 0 (the training mean): the encoder never sees them
+        state = state * jnp.zeros(cfg.state_dim, state.dtype).at[jnp.asarray(dims, jnp.int32)].set(1.0)
     if cfg.privileged_dim:
         state = jnp.concatenate([state, privileged.astype(state.dtype)], axis=-1)
     return mlp(params, state.astype(jnp.dtype(cfg.dtype)))

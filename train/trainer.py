@@ -2,7 +2,9 @@
 
 Run-folder layout of a stage `OUT/`:
   config.json      model config, train config, tasks, dataset
-  metrics.jsonl    one line per logged step (loss, action_loss, gate_*, lr, grad_norm, wall_s, samples_per_s)
+  metrics.jsonl    one line per logged step (loss, action_loss, gate_*, lr, grad_norm, wall_s, samples_per_s), and
+                   at every checkpoint the image-swap test (`swap_image_mm`, `swap_noise_mm`, ...:
+                   train/image_sensitivity.py) on a fixed batch of demo frames
   ckpt/step_N/     arrays.npz + meta.json (checkpoint.py); meta.extra holds model_config, train_config,
                    norm_stats, tokenizer, tasks. With `ema_decay` > 0 the npz also holds `ema/...`, the
                    weight average (train/ema.py), which `load_policy` returns by default.
@@ -20,6 +22,7 @@ import numpy as np
 from train import checkpoint, policy, sharding
 from train.config import TrainConfig
 from train.dataset import DemoDataset, prefetch
+from train.image_sensitivity import image_sensitivity, probe_batch
 from train.loop import run_loop
 from train.metrics import JsonlWriter
 from train.normalization import NormStats
@@ -29,6 +32,9 @@ from train.train_step import make_train_step
 
 
 WEIGHTS = ("auto", "ema", "params")
+
+
+SWAP_FRAMES = 64  # demo frames of the image-swap test logged at every checkpoint (`swap_*` rows of metrics.jsonl)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,10 +143,21 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     make_batch = lambda step: dataset.sample(np.random.default_rng([tcfg.seed, step]), tcfg.batch_size,
                                              cfg.chunk, cfg.dual_stream, stats)
     batches = prefetch(make_batch, range(start, stop), lambda b: sharding.put_batch(b, mesh))
-    save = lambda st: checkpoint.save(ckpt_dir, int(st.step), st, extra)
+    probe = probe_batch(dataset, SWAP_FRAMES, cfg, stats) if "images" in dataset.data else None
     with JsonlWriter(os.path.join(out, "metrics.jsonl")) as writer:
+        def save(st):
+            checkpoint.save(ckpt_dir, int(st.step), st, extra)
+            if probe is not None:  # the image-swap test beside the loss, at every checkpoint
+                swap = image_sensitivity(st.ema if st.ema is not None else st.params, probe, jax.random.PRNGKey(0),
+                                         cfg, stats)
+                writer.write(int(st.step) - 1, {f"swap_{k}": v for k, v in swap.items()})
+                if progress:
+                    print(f"[{desc}] step {int(st.step)}: actions move {swap['image_mm']:.1f} mm when the images are "
+                          f"swapped ({swap['noise_mm']:.1f} mm for new noise, demo chunks differ by "
+                          f"{swap['target_mm']:.1f} mm)", flush=True)
+
         state = run_loop(state, step_fn, batches, start=start, total_steps=stop, writer=writer,
                          log_every=tcfg.log_every, ckpt_every=tcfg.ckpt_every, save=save,
                          samples_per_step=tcfg.batch_size, desc=desc, progress=progress)
-    save(state)
+        save(state)
     return state, stats
