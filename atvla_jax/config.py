@@ -52,6 +52,9 @@ class Config:
     # dims only: the arm poses enter through the cameras alone) or "none" (a learned constant state token).
     # Fewer dims close the copycat shortcut: a demo's pose trajectory identifies the episode, so a policy
     # that reads the poses can fit its demos without looking (docs/results.md, "Policies that learn")
+    aux_privileged: float = 0.0  # > 0: weight of the privileged probe's loss (`privileged_probe`: the slow
+    # tokens must predict the target object's pose, batch["aux_privileged"]); training only
+    aux_privileged_dim: int = 8  # size of that target (envs_mjx.task.PRIVILEGED_DIM)
     privileged_dim: int = 0  # > 0: the fast stream also reads obs["privileged"] [B, privileged_dim] (the
     # target object's pose from the simulator; a diagnostic input, never available on a robot), concatenated to
     # the state before the state encoder
@@ -120,6 +123,8 @@ class Config:
             raise ValueError(f"vision_stem='conv' needs a power-of-2 patch_size, got {self.patch_size}")
         if self.proprio not in PROPRIO:
             raise ValueError(f"proprio={self.proprio!r}: expected one of {tuple(PROPRIO)}")
+        if self.aux_privileged < 0:
+            raise ValueError(f"aux_privileged={self.aux_privileged} must be >= 0")
         if self.privileged_dim < 0:
             raise ValueError(f"privileged_dim={self.privileged_dim} must be >= 0")
         if self.image_size % self.patch_size:

@@ -45,6 +45,7 @@ def select_batch(batch: dict, cfg: Config) -> dict:
         "actions": _get(batch, ("actions",), "batch"),
         "action_mask": _get(batch, ("action_mask",), "batch"),
         "contact": _get(batch, ("contact",), "batch"),
+        **({"aux_privileged": _get(batch, ("aux_privileged",), "batch")} if cfg.aux_privileged else {}),
     }
 
 
@@ -101,4 +102,6 @@ def check_batch(batch: dict, cfg: Config) -> int:
     _check(batch["actions"], "batch['actions']", (cfg.chunk, cfg.action_dim), b)
     _check(batch["action_mask"], "batch['action_mask']", (cfg.chunk,), b, integer=None)
     _check(batch["contact"], "batch['contact']", (), b, integer=None)
+    if cfg.aux_privileged:
+        _check(batch["aux_privileged"], "batch['aux_privileged']", (cfg.aux_privileged_dim,), b)
     return b

@@ -21,8 +21,9 @@ from atvla_jax.config import Config
 from atvla_jax.fast_stream import fast_stream as _fast_stream
 from atvla_jax.fast_stream import fast_tokens, query_switch
 from atvla_jax.flow_matching import flow_matching_loss, interpolate, sample_time, time_grid  # noqa: F401 (sample_time is public)
-from atvla_jax.slow_cache import SlowCache, init_cache_projection
-from atvla_jax.slow_stream import init_slow_stream
+from atvla_jax.privileged_probe import init_privileged_probe, privileged_probe, probe_loss
+from atvla_jax.slow_cache import SlowCache, cache_projection, init_cache_projection
+from atvla_jax.slow_stream import init_slow_stream, slow_tokens
 from atvla_jax.slow_stream import slow_stream as _slow_stream
 from atvla_jax.state_encoder import init_state_encoder
 from atvla_jax.tactile_encoder import init_tactile_encoder
@@ -49,6 +50,8 @@ def init(key, cfg: Config) -> dict:
         params["tactile_encoder"] = init_tactile_encoder(kt, cfg)
     if cfg.uses_gate:
         params["tactile_gate"] = init_tactile_gate(kg, cfg)
+    if cfg.aux_privileged:
+        params["privileged_probe"] = init_privileged_probe(jax.random.fold_in(key, 7), cfg, cfg.aux_privileged_dim)
     return params
 
 
@@ -115,7 +118,7 @@ def policy_apply(params: dict, obs: dict, key, cfg: Config):
 # ---- training loss ------------------------------------------------------------------------------------
 
 def loss(params: dict, batch: dict, key, cfg: Config):
-    """L = L_a + lambda_1 * L_g on a batch (docs/interfaces.md): slow inputs at frame t, fast inputs,
+    """L = L_a + lambda_1 * L_g (+ cfg.aux_privileged * the privileged probe's loss) on a batch (docs/interfaces.md): slow inputs at frame t, fast inputs,
     target chunk, mask and contact label at frame t + k (the dual-stream offset is in the data).
 
     Returns (scalar loss, metrics dict of scalars). Pure; call it inside your jitted train step.
@@ -123,7 +126,8 @@ def loss(params: dict, batch: dict, key, cfg: Config):
     batch = observations.select_batch(batch, cfg)
     b = observations.check_batch(batch, cfg)
     k_time, k_noise = jax.random.split(key)
-    cache = _slow_stream(params, batch["slow"], cfg)
+    tokens, token_mask = slow_tokens(params["slow"], batch["slow"], cfg)
+    cache = cache_projection(params["cache_projection"], tokens, token_mask)
     state_token, tactile_token, logit = fast_tokens(params, batch["fast"], cfg)
     contact = batch["contact"].astype(jnp.float32)
     active = None
@@ -145,6 +149,10 @@ def loss(params: dict, batch: dict, key, cfg: Config):
         total = l_a + cfg.gate_loss_weight * l_g
         metrics.update(gate_loss=l_g, gate_accuracy=jnp.mean(((logit > 0) == (contact > 0.5)).astype(jnp.float32)),
                        gate_prob=jnp.mean(jax.nn.sigmoid(logit)))
+    if cfg.aux_privileged:
+        l_p = probe_loss(privileged_probe(params["privileged_probe"], tokens, token_mask), batch["aux_privileged"])
+        total = total + cfg.aux_privileged * l_p
+        metrics["probe_loss"] = l_p
     metrics["loss"] = total
     return total, metrics
 

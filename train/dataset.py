@@ -126,9 +126,11 @@ class DemoDataset:
         if "images" in d:
             slow["images"] = d["images"][ep, t]
         fast = {"state": normalize(d["state"][ep, fast_t], stats.state_mean, stats.state_std).astype(np.float32)}
+        extra = {}
         if "privileged" in d:
-            fast["privileged"] = normalize(d["privileged"][ep, fast_t], stats.privileged_mean,
-                                           stats.privileged_std).astype(np.float32)
+            norm = lambda x: normalize(x, stats.privileged_mean, stats.privileged_std).astype(np.float32)  # noqa: E731
+            fast["privileged"] = norm(d["privileged"][ep, fast_t])  # a model input (cfg.privileged_dim)
+            extra["aux_privileged"] = norm(d["privileged"][ep, t])  # the probe's target, at the slow frame
         if self.tactile_format:
             fast["tactile"] = {self.tactile_format: d[self.tactile_format][ep, fast_t]}
         actions = d["action"][ep[:, None], idx]
@@ -141,6 +143,7 @@ class DemoDataset:
             "actions": actions.astype(np.float32),
             "action_mask": mask,
             "contact": d["contact"][ep, fast_t].astype(np.float32),
+            **extra,
             # inspection fields (dropped by to_model_batch): k, h, episode index, fast frame t + k
             "offset": k.astype(np.int32), "ratio": h.astype(np.int32),
             "episode": ep.astype(np.int32), "frame": fast_t.astype(np.int32),

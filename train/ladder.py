@@ -30,12 +30,16 @@ VARIANTS = {
     "memorize": (MEMORIZE_DEMOS, "demos", {}, {}, {}),
     "memorize_conv": (MEMORIZE_DEMOS, "demos", {"vision_stem": "conv"}, {}, {}),
     "memorize_grip": (MEMORIZE_DEMOS, "demos", {"proprio": "grip"}, {}, {}),
+    "memorize_grip_conv": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "vision_stem": "conv"}, {}, {}),
+    "memorize_grip_aux": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "aux_privileged": 1.0}, {}, {}),
     "memorize_noproprio": (MEMORIZE_DEMOS, "demos", {"proprio": "none"}, {}, {}),
     "privileged": (None, "unseen", {"privileged_dim": -1}, {}, {}),
     "generalize": (None, "unseen", {}, {}, {}),
     "conv": (None, "unseen", {"vision_stem": "conv"}, {}, {}),
     "grip": (None, "unseen", {"proprio": "grip"}, {}, {}),
     "privileged_grip": (None, "unseen", {"privileged_dim": -1, "proprio": "grip"}, {}, {}),
+    "grip_aux": (None, "unseen", {"proprio": "grip", "aux_privileged": 1.0}, {}, {}),
+    "grip_conv_aux": (None, "unseen", {"proprio": "grip", "vision_stem": "conv", "aux_privileged": 1.0}, {}, {}),
     "grip_conv": (None, "unseen", {"proprio": "grip", "vision_stem": "conv"}, {}, {}),
     "grip_shift": (None, "unseen", {"proprio": "grip"}, {"aug_shift": 2}, {}),
     "grip_conv_shift_ema": (None, "unseen", {"proprio": "grip", "vision_stem": "conv"},
@@ -101,7 +105,7 @@ def run_variant(name: str, spec, a, out: str) -> dict:
                                            "warmup_steps": min(200, a.steps // 10), "log_every": 100, "ckpt_every": 0,
                                            "seed": a.seed, **train_over})
     ds = DemoDataset(a.demos, tasks=a.tasks, tactile_format=None, relative_chunk=cfg.chunk, episodes=n,
-                     privileged=cfg.privileged_dim > 0)
+                     privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
     folder = os.path.join(out, name)
     t0 = time.perf_counter()
     train_stage(os.path.join(folder, "model"), cfg, tcfg, ds, sharding.make_mesh(a.devices), progress=not a.no_progress,
