@@ -107,6 +107,9 @@ class Config:
     # numerics / compute layout
     dtype: str = "float32"  # compute dtype ("float32" | "bfloat16"); softmax, norms and the gate stay f32
     adaln_zero: bool = True  # zero-init the adaLN gates (DiT adaLN-Zero); tests turn it off for random nets
+    cross_gate_open: bool = False  # init the cross-attention gate of every DiT block at 1 instead of 0: the
+    # slow tokens (images, language) enter the expert only through that branch, so a zero gate gives the whole
+    # slow stream zero gradient at init (PixArt-alpha leaves its cross-attention ungated for this reason)
     unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
     attention_impl: str = "einsum"  # the action expert's attention: "einsum" (ours, `attention.attend`; the
     # only one that can return weights), jax.nn.dot_product_attention with implementation "xla" | "cudnn", or

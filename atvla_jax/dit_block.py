@@ -17,6 +17,7 @@ from atvla_jax.fused_dense import modulated_dense, residual_dense
 from atvla_jax.layers import init_mlp, layer_norm, mlp, normal
 
 N_MODULATIONS = 9  # (shift, scale, gate) x (self-attention, cross-attention, MLP)
+CROSS_GATE = 5  # the cross-attention branch's gate among them
 
 
 def init_dit_block(key, cfg: Config) -> dict:
@@ -25,6 +26,8 @@ def init_dit_block(key, cfg: Config) -> dict:
     modulation = jnp.zeros((N_MODULATIONS, d), jnp.float32)
     if not cfg.adaln_zero:
         modulation = normal(kmod, (N_MODULATIONS, d), 0.5)
+    if cfg.cross_gate_open:
+        modulation = modulation.at[CROSS_GATE].add(1.0)
     return {
         "self_attn": init_attention(ks, d, cfg.expert_heads, cfg.expert_kv_heads, cfg.expert_head_dim),
         "cross_attn": init_cross_attention(kc, cfg),

@@ -32,6 +32,9 @@ VARIANTS = {
     "memorize_grip": (MEMORIZE_DEMOS, "demos", {"proprio": "grip"}, {}, {}),
     "memorize_grip_conv": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "vision_stem": "conv"}, {}, {}),
     "memorize_grip_aux": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "aux_privileged": 1.0}, {}, {}),
+    "memorize_grip_open": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "cross_gate_open": True}, {}, {}),
+    "memorize_grip_aux_open": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "aux_privileged": 1.0,
+                                                         "cross_gate_open": True}, {}, {}),
     "memorize_noproprio": (MEMORIZE_DEMOS, "demos", {"proprio": "none"}, {}, {}),
     "privileged": (None, "unseen", {"privileged_dim": -1}, {}, {}),
     "generalize": (None, "unseen", {}, {}, {}),
@@ -40,6 +43,9 @@ VARIANTS = {
     "privileged_grip": (None, "unseen", {"privileged_dim": -1, "proprio": "grip"}, {}, {}),
     "grip_aux": (None, "unseen", {"proprio": "grip", "aux_privileged": 1.0}, {}, {}),
     "grip_conv_aux": (None, "unseen", {"proprio": "grip", "vision_stem": "conv", "aux_privileged": 1.0}, {}, {}),
+    "grip_open": (None, "unseen", {"proprio": "grip", "cross_gate_open": True}, {}, {}),
+    "grip_aux_open": (None, "unseen", {"proprio": "grip", "aux_privileged": 1.0, "cross_gate_open": True}, {}, {}),
+    "privileged_open": (None, "unseen", {"privileged_dim": -1, "proprio": "grip", "cross_gate_open": True}, {}, {}),
     "grip_conv": (None, "unseen", {"proprio": "grip", "vision_stem": "conv"}, {}, {}),
     "grip_shift": (None, "unseen", {"proprio": "grip"}, {"aug_shift": 2}, {}),
     "grip_conv_shift_ema": (None, "unseen", {"proprio": "grip", "vision_stem": "conv"},
@@ -113,7 +119,7 @@ def run_variant(name: str, spec, a, out: str) -> dict:
     t_train = time.perf_counter() - t0
     lp = load_policy(os.path.join(folder, "model"))
     sens = image_sensitivity(lp.params, probe_batch(ds, 64, lp.cfg, lp.stats), jax.random.PRNGKey(0), lp.cfg, lp.stats)
-    rows = [json.loads(line) for line in open(os.path.join(folder, "model", "metrics.jsonl"))]
+    rows = [r for r in map(json.loads, open(os.path.join(folder, "model", "metrics.jsonl"))) if "action_loss" in r]
     episodes = min(ds.num_episodes // len(ds.tasks), a.episodes) if scenes == "demos" else a.episodes
     ecfg = EvalConfig(episodes=episodes, batch=min(a.eval_batch, episodes), seed=1000 + a.seed,
                       demo_seed=ds.manifest["seed"] if scenes == "demos" else None,

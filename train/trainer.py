@@ -117,7 +117,8 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     last = checkpoint.latest(ckpt_dir)
     if last is not None:
         meta = checkpoint.read_meta(last)
-        checkpoint.check_extra(meta, "model_config", extra["model_config"], last)
+        checkpoint.check_extra(meta, "model_config", extra["model_config"], last,  # fields added since: defaults
+                               got=policy.config_to_json(policy.config_from_json(meta["extra"]["model_config"])))
         checkpoint.check_extra(meta, "train_config", _math_fields(extra["train_config"]), last,
                                got=_math_fields(_with_defaults(meta["extra"].get("train_config", {}))))
         state, _ = checkpoint.restore(last, state)
