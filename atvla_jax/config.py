@@ -67,6 +67,9 @@ class Config:
     max_text_tokens: int = 16  # instruction length L may be <= this
     # vision tower (per camera, shared weights): patch embedding + optional ViT + projector to slow width
     patch_size: int = 8
+    image_norm: str = "pm1"  # pixel scaling before the stem: "pm1" (x * 2 - 1) or "standard" ((x - mean) / std
+    # per channel, `vision_encoder.SIM_IMAGE_MEAN/STD`, measured on the sim's renders): a dark scene in "pm1"
+    # is a large constant offset with the objects a small perturbation on it
     vision_stem: str = "linear"  # "linear": one dense map per p x p patch (ViT); "conv": `conv_stem`, a few 3x3
     # convolutions down to the same token grid
     stem_channels: int = 32  # first conv's channels of the conv stem (doubling at every stride-2 conv)
@@ -120,6 +123,8 @@ class Config:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"variant={self.variant!r}: expected one of {sorted(VARIANTS)}")
+        if self.image_norm not in ("pm1", "standard"):
+            raise ValueError(f"image_norm={self.image_norm!r}: expected 'pm1' or 'standard'")
         if self.vision_stem not in VISION_STEMS:
             raise ValueError(f"vision_stem={self.vision_stem!r}: expected one of {VISION_STEMS}")
         if self.vision_stem == "conv" and self.patch_size & (self.patch_size - 1):

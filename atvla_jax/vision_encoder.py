@@ -14,6 +14,12 @@ from atvla_jax.layers import dense, init_dense, init_embedding, init_layer_norm,
 from atvla_jax.transformer_block import init_transformer_stack, transformer_stack
 
 
+# Per-channel pixel mean and std of the envs_mjx renders (all cameras, 16 pick_place demos, every 10th frame;
+# stamp's are within 0.02), for cfg.image_norm == "standard".
+SIM_IMAGE_MEAN = (0.273, 0.265, 0.256)
+SIM_IMAGE_STD = (0.098, 0.122, 0.162)
+
+
 def _tower_width(cfg: Config) -> int:
     return cfg.vit_width if cfg.vit_layers else cfg.slow_width
 
@@ -47,7 +53,10 @@ def vision_encoder(params: dict, images: jax.Array, cfg: Config) -> jax.Array:
     """Camera images `[B, C, H, W, 3]` in [0, 1] -> image tokens `[B, C*N, slow_width]`."""
     dtype = jnp.dtype(cfg.dtype)
     b, c = images.shape[:2]
-    x = images.astype(dtype) * 2.0 - 1.0
+    if cfg.image_norm == "standard":
+        x = ((images - jnp.asarray(SIM_IMAGE_MEAN)) / jnp.asarray(SIM_IMAGE_STD)).astype(dtype)
+    else:
+        x = images.astype(dtype) * 2.0 - 1.0
     if cfg.vision_stem == "conv":
         h, w = x.shape[2:4]
         x = conv_stem(params["stem"], x.reshape(b * c, h, w, 3))  # [B*C, H/p, W/p, D]

@@ -152,7 +152,8 @@ def stage_pretrain(args, mesh) -> str:
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
-                          relative_chunk=cfg.chunk if args.relative_actions else 0)
+                          relative_chunk=cfg.chunk if args.relative_actions else 0,
+                          privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
     print(f"[pretrain] {cfg.name} Ex0, {'relative' if args.relative_actions else 'absolute'} actions, on "
@@ -160,6 +161,18 @@ def stage_pretrain(args, mesh) -> str:
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain")
     return out
+
+
+def finetune_config(args, init_cfg, variant: str):
+    """The fine-tune variant's config: the init checkpoint's architecture (every field but the variant, so the
+    pretrained leaves fit: stem, proprio, sizes) with the privileged probe off, then the --set overrides."""
+    import dataclasses
+    from train import policy
+    cfg = dataclasses.replace(init_cfg, variant=policy.resolve_variant(variant, args.format), aux_privileged=0.0)
+    try:
+        return policy.with_overrides(cfg, args.set)
+    except ValueError as e:
+        raise SystemExit(f"--set: {e}") from e
 
 
 def stage_finetune(args, mesh) -> list[str]:
@@ -171,9 +184,10 @@ def stage_finetune(args, mesh) -> list[str]:
                          "was trained on absolute actions; fine-tuning keeps its init's action space")
     outs = []
     for variant in args.variant:
-        cfg = model_config(args, variant, args.format)
+        cfg = finetune_config(args, init.cfg, variant)
         dataset = DemoDataset(demos_dir(args), tasks=args.finetune_tasks or args.tasks,
-                              tactile_format=cfg.tactile_format if cfg.uses_touch else None)
+                              tactile_format=cfg.tactile_format if cfg.uses_touch else None,
+                              privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
         out = os.path.join(args.run, f"finetune_{cfg.variant}")
         tcfg = _tcfg(args, "finetune", args.steps if args.stage == "finetune" else args.finetune_steps)
         print(f"[finetune] {cfg.name} {cfg.variant} ({cfg.tactile_mode}, {cfg.tactile_format}, "
