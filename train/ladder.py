@@ -37,6 +37,8 @@ VARIANTS = {
                                                          "cross_gate_open": True}, {}, {}),
     "memorize_recipe": (MEMORIZE_DEMOS, "demos", {"proprio": "grip", "aux_privileged": 1.0, "cross_gate_open": True,
                                                   "image_norm": "standard"}, {}, {}),
+    "memorize_recipe_full": (MEMORIZE_DEMOS, "demos", {"aux_privileged": 1.0, "cross_gate_open": True,
+                                                       "image_norm": "standard"}, {}, {}),
     "memorize_noproprio": (MEMORIZE_DEMOS, "demos", {"proprio": "none"}, {}, {}),
     "privileged": (None, "unseen", {"privileged_dim": -1}, {}, {}),
     "generalize": (None, "unseen", {}, {}, {}),

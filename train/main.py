@@ -60,6 +60,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--relative-actions", action="store_true",
                    help="pretrain on pose targets relative to the current state (train.action_space); "
                         "fine-tuning inherits the choice from its init checkpoint")
+    g.add_argument("--ckpt-every", type=int, default=None, metavar="N",
+                   help="checkpoint (and log the image-swap test) every N steps (default: the preset)")
     g.add_argument("--ema", type=float, default=None, metavar="DECAY",
                    help="keep an EMA of the weights with this decay (e.g. 0.999; warmed up as min(d, (1+s)/(10+s))); "
                         "eval and fine-tuning then use the average (default: the preset, off)")
@@ -138,7 +140,7 @@ def _tcfg(args, stage: str, steps: int | None):
     from train.config import preset
     over = {k: v for k, v in (("steps", steps), ("batch_size", args.batch), ("lr", args.lr), ("seed", args.seed),
                               ("ema_decay", args.ema), ("aug_shift", args.aug_shift), ("state_noise", args.state_noise),
-                              ("state_dropout", args.state_dropout)) if v is not None}
+                              ("state_dropout", args.state_dropout), ("ckpt_every", args.ckpt_every)) if v is not None}
     if stage == "finetune" and args.train_slow:
         over["freeze_slow"] = False
     try:
