@@ -64,6 +64,14 @@ PRESETS = {
 }
 
 
+# The pretraining recipe (docs/results.md, "Policies that learn"): what `python -m train.main` pretrains with
+# unless `--plain` (the settings of the runs before it). Model-config fields, train-config fields, and pose targets
+# relative to the state.
+RECIPE_MODEL = {"aux_privileged": 1.0, "cross_gate_open": True, "image_norm": "standard"}
+RECIPE_TRAIN = {"ema_decay": 0.999}
+RECIPE_RELATIVE_ACTIONS = True
+
+
 def preset(model_name: str, stage: str, **overrides) -> TrainConfig:
     table = PRESETS.get(model_name, PRESETS["sim"])
     return dataclasses.replace(table[stage], **overrides)

@@ -18,6 +18,7 @@ import time
 
 ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
 STAGES = ("all", "demos", "pretrain", "finetune", "eval")
+SHIPPED = "checkpoints/vanilla_sim_small"  # the pretrained vanilla VLA the repo ships (checkpoints/README.md)
 
 # Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
 DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 8, "eval_tasks": ["stamp", "pick_place"],
@@ -41,7 +42,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="persistent XLA compilation cache folder ('' = off; default: %(default)s)")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("demos")
-    g.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="tasks of the demos and of pretraining")
+    g.add_argument("--tasks", nargs="+", default=None,
+                   help="tasks of the demos and of training (default: all six; the default run from the shipped "
+                        "checkpoint: the --eval-tasks)")
     g.add_argument("--demo-episodes", type=int, default=DEFAULTS["demo_episodes"], help="scripted episodes per task")
     g.add_argument("--demos", default=None, help="use this demo folder instead of RUN/demos")
     g = p.add_argument_group("training")
@@ -56,10 +59,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="tactile format; picks the variant with the same components and this format (Ex3 -> Ex5/Ex7)")
     g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
     g.add_argument("--train-slow", action="store_true", help="fine-tune the slow stream too (default: frozen)")
-    g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain)")
+    g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain; the "
+                   f"`all` run: the shipped {SHIPPED} unless --from-scratch)")
+    g.add_argument("--from-scratch", action="store_true",
+                   help="`all`: the whole story from demos on (pretrain here) instead of fine-tuning the shipped checkpoint")
     g.add_argument("--relative-actions", action="store_true",
                    help="pretrain on pose targets relative to the current state (train.action_space); "
                         "fine-tuning inherits the choice from its init checkpoint")
+    g.add_argument("--plain", action="store_true",
+                   help="pretrain without the recipe (train/config.py RECIPE_*: privileged probe, open cross-attention "
+                        "gate, standardized pixels, weight EMA, relative actions): the settings of the earlier runs")
     g.add_argument("--ckpt-every", type=int, default=None, metavar="N",
                    help="checkpoint (and log the image-swap test) every N steps (default: the preset)")
     g.add_argument("--ema", type=float, default=None, metavar="DECAY",
@@ -119,10 +128,12 @@ def stage_demos(args) -> str:
 
 
 def model_config(args, variant: str, tactile_format=None):
-    """The named model config with the --set overrides."""
+    """The named model config with the recipe's fields (unless --plain) and the --set overrides."""
     from train import policy
+    from train.config import RECIPE_MODEL
     try:
-        return policy.with_overrides(policy.make_config(args.config, variant, tactile_format), args.set)
+        recipe = {} if args.plain else RECIPE_MODEL
+        return policy.with_overrides(policy.make_config(args.config, variant, tactile_format, **recipe), args.set)
     except ValueError as e:
         raise SystemExit(f"--set: {e}") from e
 
@@ -137,10 +148,12 @@ def _mesh(args):
 
 
 def _tcfg(args, stage: str, steps: int | None):
-    from train.config import preset
+    from train.config import RECIPE_TRAIN, preset
     over = {k: v for k, v in (("steps", steps), ("batch_size", args.batch), ("lr", args.lr), ("seed", args.seed),
                               ("ema_decay", args.ema), ("aug_shift", args.aug_shift), ("state_noise", args.state_noise),
                               ("state_dropout", args.state_dropout), ("ckpt_every", args.ckpt_every)) if v is not None}
+    if stage == "pretrain" and not args.plain and args.ema is None:
+        over.update(RECIPE_TRAIN)
     if stage == "finetune" and args.train_slow:
         over["freeze_slow"] = False
     try:
@@ -149,16 +162,23 @@ def _tcfg(args, stage: str, steps: int | None):
         raise SystemExit(str(e)) from e
 
 
+def relative_actions(args) -> bool:
+    """Pose targets relative to the state: --relative-actions, or the recipe's choice unless --plain."""
+    from train.config import RECIPE_RELATIVE_ACTIONS
+    return args.relative_actions or (not args.plain and RECIPE_RELATIVE_ACTIONS)
+
+
 def stage_pretrain(args, mesh) -> str:
     from train.dataset import DemoDataset
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
-                          relative_chunk=cfg.chunk if args.relative_actions else 0,
+                          relative_chunk=cfg.chunk if relative_actions(args) else 0,
                           privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
-    print(f"[pretrain] {cfg.name} Ex0, {'relative' if args.relative_actions else 'absolute'} actions, on "
+    print(f"[pretrain] {cfg.name} Ex0{'' if args.plain else ' (recipe)'}, "
+          f"{'relative' if relative_actions(args) else 'absolute'} actions, on "
           f"{len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain")
@@ -234,7 +254,13 @@ def main(argv=None) -> int:
     timer = Timer(args.run)
     t_all = time.perf_counter()
     mesh = None
-    for stage in (("demos", "pretrain", "finetune", "eval") if args.stage == "all" else (args.stage,)):
+    stages = ("demos", "pretrain", "finetune", "eval") if args.stage == "all" else (args.stage,)
+    if args.stage == "all" and not args.from_scratch and args.init is None and os.path.isdir(SHIPPED):
+        args.init, stages = SHIPPED, ("demos", "finetune", "eval")
+        args.tasks = args.tasks or list(args.eval_tasks)
+        print(f"[train.main] fine-tuning the shipped pretrained checkpoint {SHIPPED} (--from-scratch pretrains here)")
+    args.tasks = args.tasks or list(ALL_TASKS)
+    for stage in stages:
         t0 = time.perf_counter()
         if stage == "demos":
             stage_demos(args)

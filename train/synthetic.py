@@ -33,6 +33,7 @@ def write_synthetic_shards(root: str, *, tasks=("stamp", "pick_place"), episodes
             "marker2d": rng.normal(0, 0.05, (n, T, 4, 63, 2)).astype(np.float32),
             "vt_image": rng.integers(0, 256, (n, T, 4, vt_size, vt_size, 3), dtype=np.uint8),
             "contact": contact, "stage": stage,
+            "privileged": action[..., :8].copy(),  # stands in for the target pose (envs_mjx PRIVILEGED_DIM = 8)
             "success": stage[..., None] > np.arange(n_stages)[None, None, :],
             "instruction": rng.integers(1, 100, (n, 16)).astype(np.int32),
             "task_id": np.full(n, task_id, np.int32),

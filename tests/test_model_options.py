@@ -1,0 +1,111 @@
+"""The learnability options of the model config: conv stem, pixel standardization, proprio masks, the open
+cross-attention gate, the privileged input and the privileged probe (shapes, effects, finite gradients)."""
+import dataclasses
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from atvla_jax import config, policy
+from atvla_jax.conv_stem import stem_channels
+from atvla_jax.dit_block import CROSS_GATE
+from atvla_jax.vision_encoder import vision_encoder
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_train_tiny import TINY  # noqa: E402
+
+B = 3
+
+
+def _cfg(**kw):
+    return config.get("sim_small", variant="Ex0", **{**TINY, "adaln_zero": True, **kw})
+
+
+def _batch(cfg, seed=0):
+    r = np.random.default_rng(seed)
+    s = cfg.image_size
+    return {"slow": {"images": jnp.asarray(r.random((B, cfg.n_cameras, s, s, 3)), jnp.float32),
+                     "instruction": jnp.asarray(r.integers(3, 100, (B, 6)), jnp.int32)},
+            "fast": {"state": jnp.asarray(r.normal(size=(B, 14)), jnp.float32),
+                     "privileged": jnp.asarray(r.normal(size=(B, 8)), jnp.float32)},
+            "actions": jnp.asarray(r.normal(size=(B, cfg.chunk, 14)), jnp.float32),
+            "action_mask": jnp.ones((B, cfg.chunk)), "contact": jnp.zeros((B,)),
+            "aux_privileged": jnp.asarray(r.normal(size=(B, 8)), jnp.float32)}
+
+
+def test_conv_stem_keeps_the_token_grid_and_differs_from_linear():
+    cfg = _cfg(vision_stem="conv", stem_channels=8)
+    assert stem_channels(cfg) == [8, 8, 16, 32]  # patch 8: one stride-1 conv and three stride-2 convs
+    params = policy.init(jax.random.PRNGKey(0), cfg)
+    assert "stem" in params["slow"]["vision"] and "patch_embed" not in params["slow"]["vision"]
+    tokens = vision_encoder(params["slow"]["vision"], _batch(cfg)["slow"]["images"], cfg)
+    assert tokens.shape == (B, cfg.n_image_tokens, cfg.slow_width) and bool(jnp.all(jnp.isfinite(tokens)))
+    with pytest.raises(ValueError, match="power-of-2"):
+        _cfg(vision_stem="conv", patch_size=3, image_size=12)
+    with pytest.raises(ValueError, match="vision_stem"):
+        _cfg(vision_stem="resnet")
+
+
+def test_standard_image_norm_changes_the_tokens_only_through_the_pixels():
+    a, b = _cfg(), _cfg(image_norm="standard")
+    params = policy.init(jax.random.PRNGKey(0), a)  # same leaves for both
+    images = _batch(a)["slow"]["images"]
+    ta = vision_encoder(params["slow"]["vision"], images, a)
+    tb = vision_encoder(params["slow"]["vision"], images, b)
+    assert not np.allclose(ta, tb)
+    with pytest.raises(ValueError, match="image_norm"):
+        _cfg(image_norm="imagenet")
+
+
+@pytest.mark.parametrize("proprio,moving", [("full", True), ("grip", False), ("none", False)])
+def test_proprio_hides_the_pose_dims(proprio, moving):
+    cfg = _cfg(proprio=proprio)
+    params = policy.init(jax.random.PRNGKey(0), cfg)
+    from atvla_jax.state_encoder import state_encoder
+    s = jnp.zeros((1, 14))
+    pose_moved = state_encoder(params["state_encoder"], s.at[0, 0].set(3.0), cfg)
+    grip_moved = state_encoder(params["state_encoder"], s.at[0, 13].set(3.0), cfg)
+    base = state_encoder(params["state_encoder"], s, cfg)
+    assert bool(jnp.any(pose_moved != base)) == moving
+    assert bool(jnp.any(grip_moved != base)) == (proprio != "none")
+
+
+def test_cross_gate_open_starts_the_gate_at_one_and_lets_images_move_the_actions():
+    closed, opened = _cfg(), _cfg(cross_gate_open=True)
+    p0, p1 = policy.init(jax.random.PRNGKey(0), closed), policy.init(jax.random.PRNGKey(0), opened)
+    for blk in p1["expert"]["blocks"]:
+        np.testing.assert_array_equal(blk["modulation"][CROSS_GATE], 1.0)
+    obs = {**_batch(closed)["slow"], **_batch(closed)["fast"]}
+    other = {**obs, "images": obs["images"][::-1]}
+    key = jax.random.PRNGKey(1)
+    for params, cfg, moves in ((p0, closed, False), (p1, opened, True)):
+        a, _ = policy.policy_apply(params, obs, key, cfg)
+        b, _ = policy.policy_apply(params, other, key, cfg)
+        assert bool(jnp.any(jnp.abs(a - b) > 1e-6)) == moves  # adaLN-Zero: the slow stream is cut off at init
+
+
+def test_privileged_input_and_probe_loss_have_finite_gradients():
+    cfg = _cfg(privileged_dim=8, aux_privileged=1.0, adaln_zero=False)
+    params = policy.init(jax.random.PRNGKey(0), cfg)
+    batch = _batch(cfg)
+    (total, metrics), grads = jax.value_and_grad(lambda p: policy.loss(p, batch, jax.random.PRNGKey(2), cfg),
+                                                 has_aux=True)(params)
+    assert np.isclose(float(total), float(metrics["action_loss"] + metrics["probe_loss"]), rtol=1e-5)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+    assert float(jnp.abs(grads["privileged_probe"]["mlp"]["fc2"]["w"]).sum()) > 0
+    assert float(jnp.abs(grads["slow"]["vision"]["patch_embed"]["w"]).sum()) > 0
+    # the privileged input moves the state token; a missing one is a clear error
+    obs = {**batch["slow"], **batch["fast"]}
+    a, _ = policy.policy_apply(params, obs, jax.random.PRNGKey(3), cfg)
+    b, _ = policy.policy_apply(params, {**obs, "privileged": obs["privileged"] + 1.0}, jax.random.PRNGKey(3), cfg)
+    assert not np.allclose(a, b)
+    from atvla_jax.observations import ObservationError
+    with pytest.raises(ObservationError, match="privileged"):
+        policy.policy_apply(params, {k: v for k, v in obs.items() if k != "privileged"}, jax.random.PRNGKey(3), cfg)
+    without = dataclasses.replace(cfg, aux_privileged=0.0)
+    with pytest.raises(ObservationError, match="aux_privileged"):
+        policy.loss(params, {k: v for k, v in batch.items() if k != "aux_privileged"}, jax.random.PRNGKey(2), cfg)
+    assert "privileged_probe" not in policy.init(jax.random.PRNGKey(0), without)
