@@ -88,7 +88,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--episodes", type=int, default=DEFAULTS["episodes"], help="closed-loop episodes per task and touch mode")
     g.add_argument("--eval-batch", type=int, default=DEFAULTS["eval_batch"], help="episodes per jitted rollout (vmap width)")
     g.add_argument("--horizon", type=int, default=0, help="control steps per episode (0 = the task's horizon)")
-    g.add_argument("--exec-steps", type=int, default=1, help="actions executed from each fresh chunk (1 = re-plan every step)")
+    g.add_argument("--exec-steps", type=int, default=4,
+                   help="actions executed from each fresh chunk (default 4, as the recipe was measured; 1 = re-plan every step)")
     g.add_argument("--touch", nargs="+", default=None, choices=["with", "zeros", "dropout"],
                    help="touch conditions at inference (default: all three)")
     g.add_argument("--eval-seed", type=int, default=None, metavar="S",
