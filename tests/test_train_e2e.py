@@ -22,7 +22,7 @@ def test_tiny_run_writes_its_table(tmp_path, capsys):
                                    horizon=10, image_size=16)
     run = str(tmp_path / "run")
     overrides = [f"{k}={v}" for k, v in TINY.items()]
-    rc = cli.main(["--run", run, "--demos", demos, "--tasks", "pick_place", "stamp", "--pretrain-steps", "2",
+    rc = cli.main(["--from-scratch", "--run", run, "--demos", demos, "--tasks", "pick_place", "stamp", "--pretrain-steps", "2",
                    "--finetune-steps", "2", "--batch", "4", "--eval-tasks", "pick_place", "--episodes", "3",
                    "--eval-batch", "4", "--horizon", "3", "--models", "finetune_Ex3", "--no-progress",
                    "--compile-cache", "", "--set", *overrides])

@@ -18,7 +18,9 @@ import time
 
 ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
 STAGES = ("all", "demos", "pretrain", "finetune", "eval")
-SHIPPED = "checkpoints/vanilla_sim_small"  # the pretrained vanilla VLA the repo ships (checkpoints/README.md)
+# the pretrained vanilla VLA the repo ships (checkpoints/README.md), found from the repo root whatever the cwd
+SHIPPED_NAME = "checkpoints/vanilla_sim_small"
+SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), SHIPPED_NAME)
 
 # Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
 DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 8, "eval_tasks": ["stamp", "pick_place"],
@@ -60,7 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
     g.add_argument("--train-slow", action="store_true", help="fine-tune the slow stream too (default: frozen)")
     g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain; the "
-                   f"`all` run: the shipped {SHIPPED} unless --from-scratch)")
+                   f"`all` run: the shipped {SHIPPED_NAME} unless --from-scratch)")
     g.add_argument("--from-scratch", action="store_true",
                    help="`all`: the whole story from demos on (pretrain here) instead of fine-tuning the shipped checkpoint")
     g.add_argument("--relative-actions", action="store_true",
@@ -259,7 +261,7 @@ def main(argv=None) -> int:
     if args.stage == "all" and not args.from_scratch and args.init is None and os.path.isdir(SHIPPED):
         args.init, stages = SHIPPED, ("demos", "finetune", "eval")
         args.tasks = args.tasks or list(args.eval_tasks)
-        print(f"[train.main] fine-tuning the shipped pretrained checkpoint {SHIPPED} (--from-scratch pretrains here)")
+        print(f"[train.main] fine-tuning the shipped pretrained checkpoint {SHIPPED_NAME} (--from-scratch pretrains here)")
     args.tasks = args.tasks or list(ALL_TASKS)
     for stage in stages:
         t0 = time.perf_counter()
