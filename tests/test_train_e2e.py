@@ -28,8 +28,11 @@ def test_tiny_run_writes_its_table(tmp_path, capsys):
                    "--compile-cache", "", "--set", *overrides])
     assert rc == 0
     for stage in ("pretrain", "finetune_Ex3"):
-        rows = read_jsonl(os.path.join(run, stage, "metrics.jsonl"))
+        logged = read_jsonl(os.path.join(run, stage, "metrics.jsonl"))
+        rows = [r for r in logged if "loss" in r]
         assert [r["step"] for r in rows] == [0, 1] and all(r["loss"] > 0 for r in rows)
+        swaps = [r for r in logged if "swap_image_mm" in r]  # the image-swap test at the (final) checkpoint
+        assert [r["step"] for r in swaps] == [1] and all(np.isfinite(v) for v in swaps[0].values())
         assert os.path.exists(os.path.join(run, stage, "ckpt", "step_0000002", "arrays.npz"))
     result = json.load(open(os.path.join(run, "eval", "eval.json")))
     (ev,) = result["evals"]

@@ -1,8 +1,9 @@
 """`python -m train.main`: demos -> pretrain -> fine-tune -> closed-loop eval, or one stage of it.
 
-    python -m train.main                       # the whole story at sim_small scale (CPU; target <= 20 min)
+    python -m train.main                       # fine-tune Ex3 from the shipped checkpoint + eval (CPU; <= 20 min)
+    python -m train.main --from-scratch        # the whole story at sim_small scale: demos, pretrain (the recipe), ...
     python -m train.main demos    --run R      # scripted demos of the tasks (envs_mjx.generate)
-    python -m train.main pretrain --run R      # vanilla VLA (Ex0, no touch) on all demo tasks
+    python -m train.main pretrain --run R      # vanilla VLA (Ex0, no touch) on all demo tasks (the recipe; --plain: not)
     python -m train.main finetune --run R --variant Ex3 --format force6d
     python -m train.main eval     --run R --models finetune_Ex3 pretrain --eval-tasks stamp pick_place
 
