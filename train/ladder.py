@@ -39,6 +39,7 @@ VARIANTS = {
                                                   "image_norm": "standard"}, {}, {}),
     "memorize_recipe_full": (MEMORIZE_DEMOS, "demos", {"aux_privileged": 1.0, "cross_gate_open": True,
                                                        "image_norm": "standard"}, {}, {}),
+    "memorize_privileged": (MEMORIZE_DEMOS, "demos", {"privileged_dim": -1}, {}, {}),
     "memorize_noproprio": (MEMORIZE_DEMOS, "demos", {"proprio": "none"}, {}, {}),
     "privileged": (None, "unseen", {"privileged_dim": -1}, {}, {}),
     "generalize": (None, "unseen", {}, {}, {}),
