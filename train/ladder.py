@@ -105,14 +105,13 @@ def _parse_define(text: str):
 
 
 def run_variant(name: str, spec, a, out: str) -> dict:
-    import jax
     from train import policy, sharding
     from train.closed_loop import evaluate_models
     from train.config import preset
     from train.dataset import DemoDataset
     from train.evaluate import EvalConfig
-    from train.image_sensitivity import image_sensitivity, probe_batch
-    from train.trainer import load_policy, train_stage
+    from train.metrics import read_jsonl
+    from train.trainer import train_stage
 
     n, scenes, model_over, train_over, eval_over = spec
     model_over = {k: (_privileged_dim() if (k == "privileged_dim" and v == -1) else v) for k, v in model_over.items()}
@@ -127,9 +126,10 @@ def run_variant(name: str, spec, a, out: str) -> dict:
     train_stage(os.path.join(folder, "model"), cfg, tcfg, ds, sharding.make_mesh(a.devices), progress=not a.no_progress,
                 desc=name)
     t_train = time.perf_counter() - t0
-    lp = load_policy(os.path.join(folder, "model"))
-    sens = image_sensitivity(lp.params, probe_batch(ds, 64, lp.cfg, lp.stats), jax.random.PRNGKey(0), lp.cfg, lp.stats)
-    rows = [r for r in map(json.loads, open(os.path.join(folder, "model", "metrics.jsonl"))) if "action_loss" in r]
+    logged = read_jsonl(os.path.join(folder, "model", "metrics.jsonl"))
+    rows = [r for r in logged if "action_loss" in r]
+    # the stage logged the image-swap test at its final checkpoint (train.trainer.SWAP_FRAMES demo frames)
+    sens = {k[len("swap_"):]: v for k, v in [r for r in logged if "swap_image_mm" in r][-1].items() if k != "step"}
     episodes = min(ds.num_episodes // len(ds.tasks), a.episodes) if scenes == "demos" else a.episodes
     ecfg = EvalConfig(episodes=episodes, batch=min(a.eval_batch, episodes), seed=1000 + a.seed,
                       demo_seed=ds.manifest["seed"] if scenes == "demos" else None,
@@ -186,10 +186,8 @@ def main(argv=None) -> int:
     unknown = [v for v in a.variants if v not in VARIANTS]
     if unknown:
         p.error(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
-    if a.compile_cache:
-        import jax
-        jax.config.update("jax_compilation_cache_dir", os.path.abspath(a.compile_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from train.main import setup_jax
+    setup_jax(a)
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "ladder.json")
     rows = json.load(open(path))["rows"] if os.path.exists(path) else []
