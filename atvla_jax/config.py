@@ -176,6 +176,11 @@ class Config:
         """Whether training samples the fast inputs k > 0 frames after the slow ones (train's job)."""
         return VARIANTS[self.variant].dual_stream
 
+    @property
+    def reads_privileged(self) -> bool:
+        """Whether training needs the demos' `privileged` field (as an input or as the probe's target)."""
+        return self.privileged_dim > 0 or self.aux_privileged > 0
+
     # --- derived sizes ---
     @property
     def tokens_per_camera(self) -> int:

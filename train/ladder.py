@@ -120,7 +120,7 @@ def run_variant(name: str, spec, a, out: str) -> dict:
                                            "warmup_steps": min(200, a.steps // 10), "log_every": 100, "ckpt_every": 0,
                                            "seed": a.seed, **train_over})
     ds = DemoDataset(a.demos, tasks=a.tasks, tactile_format=None, relative_chunk=cfg.chunk, episodes=n,
-                     privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
+                     privileged=cfg.reads_privileged)
     folder = os.path.join(out, name)
     t0 = time.perf_counter()
     train_stage(os.path.join(folder, "model"), cfg, tcfg, ds, sharding.make_mesh(a.devices), progress=not a.no_progress,

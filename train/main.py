@@ -135,9 +135,15 @@ def model_config(args, variant: str, tactile_format=None):
     """The named model config with the recipe's fields (unless --plain) and the --set overrides."""
     from train import policy
     from train.config import RECIPE_MODEL
+    recipe = {} if args.plain else RECIPE_MODEL
+    return with_set(args, lambda: policy.make_config(args.config, variant, tactile_format, **recipe))
+
+
+def with_set(args, build):
+    """The config `build()` makes, with the --set overrides (a bad field or value exits naming it)."""
+    from train import policy
     try:
-        recipe = {} if args.plain else RECIPE_MODEL
-        return policy.with_overrides(policy.make_config(args.config, variant, tactile_format, **recipe), args.set)
+        return policy.with_overrides(build(), args.set)
     except ValueError as e:
         raise SystemExit(f"--set: {e}") from e
 
@@ -178,7 +184,7 @@ def stage_pretrain(args, mesh) -> str:
     cfg = model_config(args, "Ex0")
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
                           relative_chunk=cfg.chunk if relative_actions(args) else 0,
-                          privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
+                          privileged=cfg.reads_privileged)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
     print(f"[pretrain] {cfg.name} Ex0{'' if args.plain else ' (recipe)'}, "
@@ -194,11 +200,8 @@ def finetune_config(args, init_cfg, variant: str):
     pretrained leaves fit: stem, proprio, sizes) with the privileged probe off, then the --set overrides."""
     import dataclasses
     from train import policy
-    cfg = dataclasses.replace(init_cfg, variant=policy.resolve_variant(variant, args.format), aux_privileged=0.0)
-    try:
-        return policy.with_overrides(cfg, args.set)
-    except ValueError as e:
-        raise SystemExit(f"--set: {e}") from e
+    return with_set(args, lambda: dataclasses.replace(init_cfg, variant=policy.resolve_variant(variant, args.format),
+                                                      aux_privileged=0.0))
 
 
 def stage_finetune(args, mesh) -> list[str]:
@@ -213,7 +216,7 @@ def stage_finetune(args, mesh) -> list[str]:
         cfg = finetune_config(args, init.cfg, variant)
         dataset = DemoDataset(demos_dir(args), tasks=args.finetune_tasks or args.tasks,
                               tactile_format=cfg.tactile_format if cfg.uses_touch else None,
-                              privileged=cfg.privileged_dim > 0 or cfg.aux_privileged > 0)
+                              privileged=cfg.reads_privileged)
         out = os.path.join(args.run, f"finetune_{cfg.variant}")
         tcfg = _tcfg(args, "finetune", args.steps if args.stage == "finetune" else args.finetune_steps)
         print(f"[finetune] {cfg.name} {cfg.variant} ({cfg.tactile_mode}, {cfg.tactile_format}, "
