@@ -28,6 +28,17 @@ def _shard_arrays(states, frames, task_id: int) -> dict:
   return out
 
 
+def nonfinite_episodes(arrays: dict) -> list[int]:
+  """Indices of the episodes of a shard with a NaN or inf in any float frame field."""
+  n = arrays["task_id"].shape[0]
+  ok = np.ones(n, bool)
+  for k in FRAME_FIELDS:
+    a = arrays[k]
+    if np.issubdtype(a.dtype, np.floating):
+      ok &= np.isfinite(a.reshape(n, -1)).all(1)
+  return np.flatnonzero(~ok).tolist()
+
+
 def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_size: int = 32,
              horizon: int | None = None, progress: bool = True) -> dict:
   """Write shards + manifest for `tasks`; returns the manifest."""
@@ -56,7 +67,12 @@ def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_s
       k = start // chunk
       fname = f"{name}_{k}.npz"
       np.savez(os.path.join(out, fname), **arrays)
-      manifest["shards"].append({"file": fname, "task": name, "episodes": int(arrays["task_id"].shape[0])})
+      bad = nonfinite_episodes(arrays)
+      if bad:  # a physics blow-up: kept on disk for inspection, named here, dropped by train.dataset
+        print(f"generate: {name} shard {k}: episodes {[start + i for i in bad]} have non-finite frames",
+              file=sys.stderr, flush=True)
+      manifest["shards"].append({"file": fname, "task": name, "episodes": int(arrays["task_id"].shape[0]),
+                                 "nonfinite_episodes": [start + i for i in bad]})
       for f, a in arrays.items():
         lead = 1 if f in ("instruction", "task_id") else 2
         manifest["fields"][f] = {"shape": list(a.shape[lead:]), "dtype": str(a.dtype)}

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import sys
 import threading
 from typing import Iterator
 
@@ -83,6 +84,7 @@ class DemoDataset:
             raise ValueError(f"no shards for tasks {self.tasks} in {root}")
         self.data = {k: np.concatenate(v) for k, v in parts.items()}
         self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
+        self.dropped = self._drop_nonfinite()
         if episodes is not None:
             if episodes < 1:
                 raise ValueError(f"episodes={episodes}: expected >= 1 per task (or None for all)")
@@ -98,6 +100,26 @@ class DemoDataset:
         # task-balanced sampling: pick a task uniformly, then one of its episodes
         tid = self.data["task_id"]
         self._episodes_by_task = [np.flatnonzero(tid == t) for t in np.unique(tid)]
+
+    def _drop_nonfinite(self) -> list[int]:
+        """Drop (and name, on stderr) every episode with a NaN or inf in a float field it reads, within its
+        valid frames: a physics blow-up must not reach the stats or a batch. Returns the dropped indices
+        (positions in the shards' order, before `episodes=` selection)."""
+        valid = np.arange(self.data["action"].shape[1])[None, :] < self.length[:, None]
+        ok = np.ones(len(self.length), bool)
+        for k, v in self.data.items():
+            if np.issubdtype(v.dtype, np.floating) and v.ndim >= 2:
+                frame_ok = np.isfinite(v).reshape(v.shape[0], v.shape[1], -1).all(-1)
+                ok &= (frame_ok | ~valid).all(1)
+        dropped = np.flatnonzero(~ok).tolist()
+        if dropped:
+            if not ok.any():
+                raise ValueError(f"{self.root}: every episode has non-finite frames; the demos are unusable")
+            print(f"DemoDataset: dropping {len(dropped)} of {len(ok)} episodes with non-finite frames "
+                  f"(indices {dropped[:20]}{' ...' if len(dropped) > 20 else ''})", file=sys.stderr, flush=True)
+            self.data = {k: v[ok] for k, v in self.data.items()}
+            self.length = self.length[ok]
+        return dropped
 
     def _relative_chunks(self, chunk: int) -> np.ndarray:
         """Every valid frame's chunk relative to its state `[frames, H, 14]` (chunk steps past the end repeat
@@ -187,5 +209,6 @@ def prefetch(make_batch, steps, put, size: int = 2) -> Iterator:
             if isinstance(item, BaseException):
                 raise item
             yield item
-    finally:
+    finally:  # on exhaustion, error or close(): let the worker finish its batch and exit before we return
         stop.set()
+        thread.join(timeout=30)

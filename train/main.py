@@ -72,6 +72,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--plain", action="store_true",
                    help="pretrain without the recipe (train/config.py RECIPE_*: privileged probe, open cross-attention "
                         "gate, standardized pixels, weight EMA, relative actions): the settings of the earlier runs")
+    g.add_argument("--max-minutes", type=float, default=None, metavar="M",
+                   help="stop each training stage after M minutes of steps, save its checkpoint and go on (the "
+                        "schedule keeps --steps; the same command resumes). For a lent machine's lease")
     g.add_argument("--ckpt-every", type=int, default=None, metavar="N",
                    help="checkpoint (and log the image-swap test) every N steps (default: the preset)")
     g.add_argument("--ema", type=float, default=None, metavar="DECAY",
@@ -191,8 +194,17 @@ def stage_pretrain(args, mesh) -> str:
           f"{'relative' if relative_actions(args) else 'absolute'} actions, on "
           f"{len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
-    train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain")
+    train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
+                max_seconds=max_seconds(args))
     return out
+
+
+def max_seconds(args) -> float | None:
+    if args.max_minutes is None:
+        return None
+    if not args.max_minutes > 0:
+        raise SystemExit(f"--max-minutes {args.max_minutes}: expected a positive number of minutes")
+    return 60.0 * args.max_minutes
 
 
 def finetune_config(args, init_cfg, variant: str):
@@ -222,7 +234,8 @@ def stage_finetune(args, mesh) -> list[str]:
         print(f"[finetune] {cfg.name} {cfg.variant} ({cfg.tactile_mode}, {cfg.tactile_format}, "
               f"{'dual-stream' if cfg.dual_stream else '1:1'}) from {init.meta.get('step')} pretrain steps, "
               f"{tcfg.steps} steps x {tcfg.batch_size}, slow stream {'frozen' if tcfg.freeze_slow else 'trained'} -> {out}")
-        train_stage(out, cfg, tcfg, dataset, mesh, init_from=init, progress=not args.no_progress, desc=f"finetune {cfg.variant}")
+        train_stage(out, cfg, tcfg, dataset, mesh, init_from=init, progress=not args.no_progress,
+                    desc=f"finetune {cfg.variant}", max_seconds=max_seconds(args))
         outs.append(out)
     return outs
 

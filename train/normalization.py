@@ -43,6 +43,10 @@ def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool 
     sm, ss = moments(state)
     am, ast = moments(action)
     pm, ps = moments(privileged) if privileged is not None else (None, None)
+    bad = [n for n, v in (("state", (sm, ss)), ("action", (am, ast)), ("privileged", (pm, ps)))
+           if v[0] is not None and not (np.isfinite(v[0]).all() and np.isfinite(v[1]).all())]
+    if bad:
+        raise ValueError(f"normalization stats of {bad} are not finite: the data holds NaN or inf")
     return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast, relative_actions=relative_actions,
                      privileged_mean=pm, privileged_std=ps)
 

@@ -23,7 +23,7 @@ from train import checkpoint, policy, sharding
 from train.config import TrainConfig
 from train.dataset import DemoDataset, prefetch
 from train.image_sensitivity import image_sensitivity, probe_batch
-from train.loop import run_loop
+from train.loop import NonFiniteLoss, run_loop
 from train.metrics import JsonlWriter
 from train.normalization import NormStats
 from train.optimizer import adamw
@@ -91,12 +91,15 @@ def load_policy(path: str, weights: str = "auto") -> LoadedPolicy:
 
 def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDataset, mesh, *,
                 init_from: LoadedPolicy | None = None, stats: NormStats | None = None,
-                until: int | None = None, progress: bool = True, desc: str = "train") -> tuple[TrainState, NormStats]:
+                until: int | None = None, progress: bool = True, desc: str = "train",
+                max_seconds: float | None = None) -> tuple[TrainState, NormStats]:
     """Train `cfg` on `dataset` for `tcfg.steps` (resuming from `out/ckpt` when present).
 
     `init_from`: pretrained weights copied into every matching leaf (new tactile/gate leaves fresh) and
     its normalization stats reused; `load_policy` gives the init checkpoint's EMA when it has one. `until`
-    stops early after that step (the schedule stays tcfg.steps).
+    stops early after that step (the schedule stays tcfg.steps); so does `max_seconds` of training wall time
+    (then the checkpoint is saved and a later call with the same arguments resumes). A non-finite loss stops
+    training with `NonFiniteLoss` naming the step and the batch's episodes (nothing of that state is saved).
     """
     sharding.check_batch_size(tcfg.batch_size, mesh)
     os.makedirs(out, exist_ok=True)
@@ -157,8 +160,14 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
                           f"swapped ({swap['noise_mm']:.1f} mm for new noise, demo chunks differ by "
                           f"{swap['target_mm']:.1f} mm)", flush=True)
 
-        state = run_loop(state, step_fn, batches, start=start, total_steps=stop, writer=writer,
-                         log_every=tcfg.log_every, ckpt_every=tcfg.ckpt_every, save=save,
-                         samples_per_step=tcfg.batch_size, desc=desc, progress=progress)
+        try:
+            state = run_loop(state, step_fn, batches, start=start, total_steps=stop, writer=writer,
+                             log_every=tcfg.log_every, ckpt_every=tcfg.ckpt_every, save=save,
+                             samples_per_step=tcfg.batch_size, desc=desc, progress=progress, max_seconds=max_seconds)
+        except NonFiniteLoss as e:
+            episodes = sorted(set(make_batch(e.step)["episode"].tolist()))
+            e.add_note(f"the batch of step {e.step} drew episodes {episodes[:32]} of {dataset.root} (the first "
+                       f"non-finite one is at most {tcfg.log_every} steps earlier)")
+            raise
         save(state)
     return state, stats

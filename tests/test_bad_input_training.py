@@ -1,0 +1,93 @@
+"""Non-finite data never reaches training silently (issue 14): a demo episode with a NaN or inf frame is
+dropped and named, stats must be finite, a NaN loss stops training at once with the step and the batch's
+episodes, and a time budget stops a stage cleanly with a checkpoint that resumes."""
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from train import checkpoint, policy, sharding
+from train.config import TrainConfig
+from train.dataset import DemoDataset
+from train.loop import NonFiniteLoss
+from train.normalization import compute_stats
+from train.synthetic import write_synthetic_shards
+from train.trainer import train_stage
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_train_tiny import TINY  # noqa: E402
+
+
+def _poison(root, field, episode, frame, value=np.nan):
+    """Write `value` into one frame of one episode of the manifest's first shard."""
+    with open(os.path.join(root, "manifest.json")) as f:
+        path = os.path.join(root, json.load(f)["shards"][0]["file"])
+    with np.load(path) as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    arrays[field][episode, frame].flat[0] = value
+    np.savez(path, **arrays)
+    return episode
+
+
+def test_dataset_drops_and_names_episodes_with_nonfinite_frames(tmp_path, capsys):
+    root = write_synthetic_shards(str(tmp_path / "d"), episodes=4, horizon=10, image_size=16)
+    clean = DemoDataset(root, tactile_format="force6d")
+    assert clean.dropped == []
+    _poison(root, "state", 1, 3)
+    _poison(root, "force6d", 2, 0, np.inf)
+    ds = DemoDataset(root, tactile_format="force6d")
+    assert ds.dropped == [1, 2]
+    assert ds.num_episodes == clean.num_episodes - 2
+    assert "dropping 2 of" in capsys.readouterr().err
+    assert all(np.isfinite(v).all() for v in ds.data.values() if np.issubdtype(v.dtype, np.floating))
+    # a field the dataset does not read does not drop the episode
+    assert DemoDataset(root, tactile_format=None).dropped == [1]
+
+
+def test_nonfinite_stats_are_refused():
+    x = np.zeros((5, 14), np.float32)
+    bad = x.copy()
+    bad[2, 3] = np.nan
+    with pytest.raises(ValueError, match="not finite"):
+        compute_stats(bad, x)
+    with pytest.raises(ValueError, match=r"\['action'\]"):
+        compute_stats(x, bad)
+
+
+def test_nan_loss_stops_training_with_the_step_and_episodes(tmp_path, monkeypatch):
+    root = write_synthetic_shards(str(tmp_path / "d"), episodes=3, horizon=10, image_size=16)
+    ds = DemoDataset(root, tactile_format=None)
+    cfg = policy.make_config("sim_small", "Ex0", **TINY)
+    real_sample = ds.sample
+
+    def sample(rng, batch_size, *a, **k):  # training batches from step 2 on carry a NaN state (past the guard)
+        b = real_sample(rng, batch_size, *a, **k)
+        if batch_size == 2:  # not the image-swap probe's batch
+            if sample.calls >= 2:
+                b["fast"]["state"][0, 0] = np.nan
+            sample.calls += 1
+        return b
+    sample.calls = 0
+    monkeypatch.setattr(ds, "sample", sample)
+    out = str(tmp_path / "run")
+    with pytest.raises(NonFiniteLoss) as e:
+        train_stage(out, cfg, TrainConfig(steps=6, batch_size=2, log_every=1), ds, sharding.make_mesh(1),
+                    progress=False)
+    assert e.value.step == 2
+    assert any("drew episodes" in n for n in e.value.__notes__)
+    assert checkpoint.latest(os.path.join(out, "ckpt")) is None  # nothing of the NaN state was saved
+
+
+def test_time_budget_stops_saves_and_resumes(tmp_path):
+    root = write_synthetic_shards(str(tmp_path / "d"), episodes=2, horizon=10, image_size=16)
+    ds = DemoDataset(root, tactile_format=None)
+    cfg = policy.make_config("sim_small", "Ex0", **TINY)
+    out = str(tmp_path / "run")
+    tcfg = TrainConfig(steps=50, batch_size=2, log_every=1)
+    state, _ = train_stage(out, cfg, tcfg, ds, sharding.make_mesh(1), progress=False, max_seconds=1e-9)
+    assert int(state.step) == 1  # the budget is checked after each step
+    assert os.path.basename(checkpoint.latest(os.path.join(out, "ckpt"))) == "step_0000001"
+    state, _ = train_stage(out, cfg, tcfg, ds, sharding.make_mesh(1), progress=False, until=3)
+    assert int(state.step) == 3
