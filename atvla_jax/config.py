@@ -8,6 +8,8 @@ so `dataclasses.replace(cfg, variant="Ex5")` is always consistent.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import NamedTuple
 
 TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
@@ -121,6 +123,7 @@ class Config:
     # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only)
 
     def __post_init__(self):
+        _check_field_types(self)
         if self.variant not in VARIANTS:
             raise ValueError(f"variant={self.variant!r}: expected one of {sorted(VARIANTS)}")
         if self.image_norm not in ("pm1", "standard"):
@@ -153,6 +156,13 @@ class Config:
             raise ValueError(f"expert_kernels={self.expert_kernels!r}: expected one of {EXPERT_KERNELS}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps={self.flow_steps} must be >= 1")
+        if self.time_embed_dim % 2:
+            raise ValueError(f"time_embed_dim={self.time_embed_dim}: expected an even number (sin and cos halves)")
+        if self.proprio == "grip" and max(GRIP_DIMS) >= self.state_dim:
+            raise ValueError(f"proprio='grip' reads state dims {GRIP_DIMS}: state_dim={self.state_dim} must be > "
+                             f"{max(GRIP_DIMS)}")
+        if not 0.0 < self.gate_threshold < 1.0:
+            raise ValueError(f"gate_threshold={self.gate_threshold}: expected a probability in (0, 1)")
 
     # --- what the variant means (paper Table 3) ---
     @property
@@ -202,6 +212,31 @@ class Config:
             "marker2d": (self.n_pads, self.n_markers, 2),
             "vt_image": (self.n_pads, self.vt_image_size, self.vt_image_size, 3),
         }[self.tactile_format]
+
+
+# Ranges of the numeric fields (every other int field is a size: >= 1). Checked on every construction, so a
+# config from `--set`, `dataclasses.replace` or a checkpoint's JSON never reaches the model with a size of 0.
+_AT_LEAST_ZERO = ("privileged_dim", "vit_layers", "slow_layers")
+_POSITIVE_FLOATS = ("vit_mlp_ratio", "mlp_ratio", "expert_mlp_ratio", "time_beta_a", "time_beta_b")
+_NONNEGATIVE_FLOATS = ("aux_privileged", "gate_loss_weight")
+
+
+def _check_field_types(cfg: Config) -> None:
+    """Type and range of every int / float / bool field, naming the field, the value and what is allowed."""
+    for f in dataclasses.fields(cfg):
+        value, kind = getattr(cfg, f.name), str(f.type)
+        if kind == "bool" and not isinstance(value, bool):
+            raise ValueError(f"{f.name}={value!r}: expected True or False")
+        if kind == "int":
+            low = 0 if f.name in _AT_LEAST_ZERO else 1
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{f.name}={value!r}: expected an integer >= {low}")
+        if kind == "float":
+            low, allowed = (0.0, "a finite number > 0") if f.name in _POSITIVE_FLOATS else (
+                (0.0, "a finite number >= 0") if f.name in _NONNEGATIVE_FLOATS else (-math.inf, "a finite number"))
+            ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+            if not ok or value < low or (value == low and f.name in _POSITIVE_FLOATS):
+                raise ValueError(f"{f.name}={value!r}: expected {allowed}")
 
 
 CONFIGS = {

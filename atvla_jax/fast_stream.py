@@ -12,6 +12,7 @@ from atvla_jax.action_expert import action_expert, layer_caches, time_conditioni
 from atvla_jax.adaptive_cross_attention import select_query_token
 from atvla_jax.config import Config
 from atvla_jax.flow_matching import euler_sample, time_grid
+from atvla_jax.input_faults import fast_faults, finish_actions, zero_nonfinite
 from atvla_jax.slow_cache import SlowCache
 from atvla_jax.state_encoder import state_encoder
 from atvla_jax.tactile_encoder import tactile_encoder
@@ -24,8 +25,9 @@ def fast_tokens(params: dict, obs_fast: dict, cfg: Config):
         state_token = state_encoder(params["state_encoder"], obs_fast["state"], cfg, obs_fast.get("privileged"))
     if not cfg.uses_touch:
         return state_token, None, None
-    with jax.named_scope("tactile_encoder"):
-        tactile_token = tactile_encoder(params["tactile_encoder"], obs_fast["tactile"][cfg.tactile_format], cfg)
+    with jax.named_scope("tactile_encoder"):  # a non-finite reading reads as zero touch (input_faults.TACTILE)
+        touch = zero_nonfinite(obs_fast["tactile"][cfg.tactile_format])
+        tactile_token = tactile_encoder(params["tactile_encoder"], touch, cfg)
     logit = None
     if cfg.uses_gate:
         with jax.named_scope("tactile_gate"):
@@ -63,9 +65,15 @@ def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.A
 
 
 def fast_stream(params: dict, cache: SlowCache, obs_fast: dict, key, cfg: Config):
-    """`{"state": [B, 14], "tactile": {fmt: [B, P, ...]}}` + SlowCache -> (actions `[B, H, 14]`, gate_prob `[B]`)."""
+    """`{"state": [B, 14], "tactile": {fmt: [B, P, ...]}}` + SlowCache -> (actions `[B, H, 14]`, gate_prob `[B]`,
+    fault codes `[B]` int32 of the slow and fast inputs: `input_faults`, whose table says what a faulty sample gets)."""
+    code = fast_faults(obs_fast, cfg)
+    if cache.faults is not None:
+        code = code | cache.faults
     state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg)
     cond, prob = query_switch(state_token, tactile_token, logit, cfg)
     noise = jax.random.normal(key, (state_token.shape[0], cfg.chunk, cfg.action_dim), jnp.float32)
     with jax.named_scope("flow_sampler"):
-        return sample_actions(params, cond, cache, noise, cfg), prob
+        actions = sample_actions(params, cond, cache, noise, cfg)
+    actions, code = finish_actions(actions, code)
+    return actions, prob, code

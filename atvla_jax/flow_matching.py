@@ -28,10 +28,12 @@ def interpolate(actions: jax.Array, noise: jax.Array, t: jax.Array) -> tuple[jax
 
 
 def flow_matching_loss(v: jax.Array, u: jax.Array, action_mask: jax.Array) -> jax.Array:
-    """Masked mean squared velocity error: v, u `[B, H, A]`, mask `[B, H]` (0 past the episode end)."""
+    """Masked mean squared velocity error: v, u `[B, H, A]`, mask `[B, H]` (0 past the episode end).
+
+    Masked steps are selected out (`where`), not multiplied by 0, so a NaN there cannot reach the loss."""
     per_step = jnp.mean(jnp.square(v - u), axis=-1)  # [B, H]
     mask = action_mask.astype(jnp.float32)
-    return jnp.sum(per_step * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+    return jnp.sum(jnp.where(mask > 0, per_step * mask, 0.0)) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def time_grid(cfg: Config) -> jax.Array:

@@ -1,23 +1,31 @@
 """Small building blocks shared by every part of the model: dense, norms, the MLP, embeddings."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 
-def normal(key, shape, scale: float = 1.0) -> jax.Array:
-    """N(0, scale^2) f32 weights of `shape`, reproducible from `key`.
+def _host_normal(seed, shape: tuple[int, ...], scale: float) -> np.ndarray:
+    return np.random.default_rng(np.asarray(seed).ravel()).standard_normal(shape, np.float32) * np.float32(scale)
 
-    With a concrete key the draw happens on the host in numpy: eager init then compiles nothing (drawing
-    every leaf with jax.random costs one XLA compile per shape, tens of seconds on 2 CPU cores). Under
-    tracing (`jax.eval_shape`, `jax.jit`) it falls back to `jax.random.normal`.
+
+def normal(key, shape, scale: float = 1.0) -> jax.Array:
+    """N(0, scale^2) f32 weights of `shape`, reproducible from `key`: one key, one result, jitted or not.
+
+    The draw always happens on the host in numpy, seeded from the key's data: eager init then compiles nothing
+    (drawing every leaf with jax.random costs one XLA compile per shape, tens of seconds on 2 CPU cores), and
+    under tracing (`jax.jit`, `jax.eval_shape`) the same numpy draw runs as a `jax.pure_callback`, so a jitted
+    init gives the very same weights as an eager one.
     """
-    try:
-        seed = np.asarray(jax.random.key_data(key)).ravel()
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return jax.random.normal(key, shape, jnp.float32) * scale
-    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape, np.float32) * np.float32(scale))
+    shape = tuple(shape)
+    seed = jax.random.key_data(key)
+    if isinstance(seed, jax.core.Tracer):
+        return jax.pure_callback(functools.partial(_host_normal, shape=shape, scale=scale),
+                                 jax.ShapeDtypeStruct(shape, jnp.float32), seed)
+    return jnp.asarray(_host_normal(seed, shape, scale))
 
 
 def init_dense(key, d_in: int, d_out, *, bias: bool = True, scale: float = 1.0) -> dict:

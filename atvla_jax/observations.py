@@ -46,6 +46,9 @@ def select_batch(batch: dict, cfg: Config) -> dict:
         "action_mask": _get(batch, ("action_mask",), "batch"),
         "contact": _get(batch, ("contact",), "batch"),
         **({"aux_privileged": _get(batch, ("aux_privileged",), "batch")} if cfg.aux_privileged else {}),
+        **({"grounding": {"slow": select_slow(batch["grounding"]["slow"], "batch['grounding']['slow']"),
+                          "target": batch["grounding"]["target"]}}
+           if cfg.aux_privileged and "grounding" in batch else {}),
     }
 
 
@@ -55,6 +58,8 @@ def _check(x, field: str, expected: tuple, batch: int | None, *, integer: bool |
     shape = tuple(getattr(x, "shape", ()))
     want = "[B, " + ", ".join("*" if e is None else str(e) for e in expected) + "]"
     ok = len(shape) == 1 + len(expected) and all(e is None or e == s for e, s in zip(expected, shape[1:]))
+    if ok and shape[0] < 1:
+        raise ObservationError(f"{field}: batch size 0: expected at least 1 sample")
     if ok and batch is not None and shape[0] != batch:
         raise ObservationError(f"{field}: batch size {shape[0]} != {batch} of the other fields")
     if not ok:
@@ -94,6 +99,8 @@ def check_cache(cache, cfg: Config, batch: int) -> None:
                                    f"got {list(shape)}")
     if cache.mask.shape != (batch, cache.keys.shape[2]):
         raise ObservationError(f"cache.mask: expected shape [{batch}, {cache.keys.shape[2]}], got {list(cache.mask.shape)}")
+    if cache.faults is not None and tuple(cache.faults.shape) != (batch,):
+        raise ObservationError(f"cache.faults: expected shape [{batch}], got {list(cache.faults.shape)}")
 
 
 def check_batch(batch: dict, cfg: Config) -> int:
@@ -105,3 +112,23 @@ def check_batch(batch: dict, cfg: Config) -> int:
     if cfg.aux_privileged:
         _check(batch["aux_privileged"], "batch['aux_privileged']", (cfg.aux_privileged_dim,), b)
     return b
+
+
+def check_params(params, cfg: Config, parts: tuple[str, ...]) -> None:
+    """Raise unless `params` holds every top-level part in `parts` (e.g. params of an Ex0 checkpoint given to a
+    config that reads touch)."""
+    have = sorted(params) if isinstance(params, dict) else []
+    missing = [p for p in parts if p not in have]
+    if missing:
+        raise ObservationError(f"params have no {missing} (they have {have}); variant {cfg.variant} "
+                               f"({cfg.tactile_mode} touch) needs {list(parts)}: params of another variant? "
+                               "train.policy.init_from_pretrained builds a variant's params from another's")
+
+
+def fast_parts(cfg: Config) -> tuple[str, ...]:
+    """The top-level params the fast stream reads."""
+    return ("state_encoder", "expert") + (("tactile_encoder",) if cfg.uses_touch else ()) + (
+        ("tactile_gate",) if cfg.uses_gate else ())
+
+
+SLOW_PARTS = ("slow", "cache_projection")

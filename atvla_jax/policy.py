@@ -15,7 +15,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from atvla_jax import observations
+from atvla_jax import input_faults, observations
 from atvla_jax.action_expert import action_expert, init_action_expert, layer_caches, time_conditioning
 from atvla_jax.config import Config
 from atvla_jax.fast_stream import fast_stream as _fast_stream
@@ -37,7 +37,8 @@ __all__ = ["SlowCache", "init", "slow_stream", "fast_stream", "policy_apply", "l
 def init(key, cfg: Config) -> dict:
     """Random params (f32) as a nested dict; only the parts the variant uses are created.
 
-    Weights are drawn on the host (see `layers.normal`); `jax.eval_shape(lambda k: init(k, cfg), key)` gives shapes only.
+    Weights are drawn on the host (see `layers.normal`), the same for one key whether `init` is jitted or not;
+    `jax.eval_shape(lambda k: init(k, cfg), key)` gives shapes only.
     """
     ks, kc, kst, ke, kt, kg = jax.random.split(key, 6)
     params = {
@@ -72,17 +73,20 @@ def param_counts(params: dict) -> dict:
 # ---- the two streams, each jitted on its own -------------------------------------------------------
 
 def _slow_impl(params, obs_slow, cfg):
+    observations.check_params(params, cfg, observations.SLOW_PARTS)
     observations.check_slow(obs_slow, cfg)
     return _slow_stream(params, obs_slow, cfg)
 
 
 def _fast_impl(params, cache, obs_fast, key, cfg):
+    observations.check_params(params, cfg, observations.fast_parts(cfg))
     b = observations.check_fast(obs_fast, cfg)
     observations.check_cache(cache, cfg, b)
     return _fast_stream(params, cache, obs_fast, key, cfg)
 
 
 def _fused_impl(params, obs_slow, obs_fast, key, cfg):
+    observations.check_params(params, cfg, observations.SLOW_PARTS + observations.fast_parts(cfg))
     b = observations.check_slow(obs_slow, cfg)
     observations.check_fast(obs_fast, cfg, batch=b)
     return _fast_stream(params, _slow_stream(params, obs_slow, cfg), obs_fast, key, cfg)
@@ -100,19 +104,43 @@ def slow_config(cfg: Config) -> Config:
                                train_switch="label")
 
 
+# Bad values (NaN pixels, token ids past the vocabulary, NaN touch, ...): the jitted programs flag them per sample
+# with a defined behaviour (`input_faults`); these Python entry points raise `ObservationError` for concrete inputs
+# (one [B] int32 fetch of the codes, after the call), and return the codes instead with `return_faults=True`.
+
+def _checked(outputs, code, return_faults: bool, inputs: dict, rules: list):
+    if return_faults:
+        return (*outputs, code)
+    if not input_faults.is_traced(code):
+        input_faults.raise_if_faulty(code, inputs, rules)
+    return outputs
+
+
 def slow_stream(params: dict, obs: dict, cfg: Config) -> SlowCache:
-    """`{"images": [B, 3, H, W, 3], "instruction": [B, L]}` -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`)."""
-    return slow_stream_jit(params, observations.select_slow(obs), cfg=slow_config(cfg))
+    """`{"images": [B, 3, H, W, 3], "instruction": [B, L]}` -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`, and
+    `faults [B]`). Concrete inputs with bad values raise `ObservationError`."""
+    obs_slow = observations.select_slow(obs)
+    cache = slow_stream_jit(params, obs_slow, cfg=slow_config(cfg))
+    if not input_faults.is_traced(cache.faults):
+        input_faults.raise_if_faulty(cache.faults, obs_slow, input_faults.slow_rules(cfg))
+    return cache
 
 
-def fast_stream(params: dict, cache: SlowCache, obs: dict, key, cfg: Config):
-    """`{"state": [B, 14], "tactile": {fmt: ...}}` + cache -> (actions `[B, H, 14]`, gate_prob `[B]`)."""
-    return fast_stream_jit(params, cache, observations.select_fast(obs, cfg), key, cfg=cfg)
+def fast_stream(params: dict, cache: SlowCache, obs: dict, key, cfg: Config, *, return_faults: bool = False):
+    """`{"state": [B, 14], "tactile": {fmt: ...}}` + cache -> (actions `[B, H, 14]`, gate_prob `[B]`), plus the fault
+    codes `[B]` with `return_faults` (then nothing raises); otherwise concrete inputs with bad values raise."""
+    obs_fast = observations.select_fast(obs, cfg)
+    *outputs, code = fast_stream_jit(params, cache, obs_fast, key, cfg=cfg)
+    return _checked(tuple(outputs), code, return_faults, obs_fast, input_faults.fast_rules(cfg))
 
 
-def policy_apply(params: dict, obs: dict, key, cfg: Config):
-    """Fused 1:1 path: one dict with slow and fast fields -> (actions `[B, H, 14]`, gate_prob `[B]`)."""
-    return policy_apply_jit(params, observations.select_slow(obs), observations.select_fast(obs, cfg), key, cfg=cfg)
+def policy_apply(params: dict, obs: dict, key, cfg: Config, *, return_faults: bool = False):
+    """Fused 1:1 path: one dict with slow and fast fields -> (actions `[B, H, 14]`, gate_prob `[B]`) (+ fault codes
+    `[B]` with `return_faults`; otherwise concrete inputs with bad values raise)."""
+    obs_slow, obs_fast = observations.select_slow(obs), observations.select_fast(obs, cfg)
+    *outputs, code = policy_apply_jit(params, obs_slow, obs_fast, key, cfg=cfg)
+    return _checked(tuple(outputs), code, return_faults, {**obs_slow, **obs_fast},
+                    input_faults.slow_rules(cfg) + input_faults.fast_rules(cfg))
 
 
 # ---- training loss ------------------------------------------------------------------------------------
@@ -121,10 +149,18 @@ def loss(params: dict, batch: dict, key, cfg: Config):
     """L = L_a + lambda_1 * L_g (+ cfg.aux_privileged * the privileged probe's loss) on a batch (docs/interfaces.md): slow inputs at frame t, fast inputs,
     target chunk, mask and contact label at frame t + k (the dual-stream offset is in the data).
 
-    Returns (scalar loss, metrics dict of scalars). Pure; call it inside your jitted train step.
+    Returns (scalar loss, metrics dict of scalars). Pure; call it inside your jitted train step. A batch with a bad
+    value (`input_faults.batch_rules`: a NaN input, a contact label outside [0, 1], a NaN target where the mask is
+    > 0, ...) gives a NaN loss under jit and raises `ObservationError` when called eagerly on concrete arrays.
+    Target slots with action_mask 0 are ignored, NaN or not.
     """
     batch = observations.select_batch(batch, cfg)
+    observations.check_params(params, cfg, observations.SLOW_PARTS + observations.fast_parts(cfg) + (
+        ("privileged_probe",) if cfg.aux_privileged else ()))
     b = observations.check_batch(batch, cfg)
+    code = input_faults.batch_faults(batch, cfg)
+    if not input_faults.is_traced(code):
+        input_faults.raise_if_faulty(code, batch, input_faults.batch_rules(cfg), root="batch")
     k_time, k_noise = jax.random.split(key)
     tokens, token_mask = slow_tokens(params["slow"], batch["slow"], cfg)
     cache = cache_projection(params["cache_projection"], tokens, token_mask)
@@ -136,12 +172,15 @@ def loss(params: dict, batch: dict, key, cfg: Config):
     cond, _ = query_switch(state_token, tactile_token, logit, cfg, active=active)
 
     actions = batch["actions"].astype(jnp.float32)
+    mask = batch["action_mask"].astype(jnp.float32)
+    # a masked slot never enters the loss, but its value does enter x_t: keep a NaN there out of the arithmetic
+    actions = jnp.where(jnp.isfinite(actions) | (mask[..., None] > 0), actions, 0.0)
     t = sample_time(k_time, b, cfg)
     noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
     x_t, u = interpolate(actions, noise, t)
     block_mod, final_mod = time_conditioning(params["expert"], t, cfg)  # [B, 9, D], [B, 2, D]
     v = action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, cfg), cache.mask, cfg)
-    l_a = flow_matching_loss(v, u, batch["action_mask"])
+    l_a = flow_matching_loss(v, u, mask)
     metrics = {"action_loss": l_a}
     total = l_a
     if cfg.uses_gate:
@@ -153,6 +192,13 @@ def loss(params: dict, batch: dict, key, cfg: Config):
         l_p = probe_loss(privileged_probe(params["privileged_probe"], tokens, token_mask), batch["aux_privileged"])
         total = total + cfg.aux_privileged * l_p
         metrics["probe_loss"] = l_p
+        if "grounding" in batch:  # co-training: the probe on rendered scenes (train/grounding.py), slow stream only
+            g = batch["grounding"]
+            g_tokens, g_mask = slow_tokens(params["slow"], g["slow"], cfg)
+            l_s = probe_loss(privileged_probe(params["privileged_probe"], g_tokens, g_mask), g["target"])
+            total = total + cfg.aux_privileged * l_s
+            metrics["grounding_loss"] = l_s
+    total = jnp.where(jnp.any(code != 0), jnp.nan, total)  # a faulty sample is never trained on silently
     metrics["loss"] = total
     return total, metrics
 
@@ -160,6 +206,7 @@ def loss(params: dict, batch: dict, key, cfg: Config):
 # ---- attention maps (paper Fig. 3) ------------------------------------------------------------------
 
 def _maps_impl(params, obs_slow, obs_fast, key, cfg):
+    observations.check_params(params, cfg, observations.SLOW_PARTS + observations.fast_parts(cfg))
     b = observations.check_slow(obs_slow, cfg)
     observations.check_fast(obs_fast, cfg, batch=b)
     cache = _slow_stream(params, obs_slow, cfg)

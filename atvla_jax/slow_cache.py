@@ -18,6 +18,7 @@ class SlowCache(NamedTuple):
     keys: jax.Array  # [L, B, T, Hkv, Dh] one slab per action-expert layer
     values: jax.Array  # [L, B, T, Hkv, Dh]
     mask: jax.Array  # [B, T] bool, True = a real token (padding text tokens are False)
+    faults: jax.Array | None = None  # [B] int32 fault codes of the slow inputs (atvla_jax.input_faults; 0 = valid)
 
 
 def init_cache_projection(key, cfg: Config) -> dict:

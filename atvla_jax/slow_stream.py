@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from atvla_jax.config import Config
+from atvla_jax.input_faults import slow_faults
 from atvla_jax.layers import init_layer_norm, layer_norm
 from atvla_jax.slow_cache import SlowCache, cache_projection
 from atvla_jax.text_embedding import init_text_embedding, text_embedding
@@ -40,7 +41,9 @@ def slow_tokens(params: dict, obs_slow: dict, cfg: Config) -> tuple[jax.Array, j
 
 
 def slow_stream(params: dict, obs_slow: dict, cfg: Config) -> SlowCache:
-    """Full-model params and slow inputs -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`, mask `[B, T]`)."""
+    """Full-model params and slow inputs -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`, mask `[B, T]`, the
+    inputs' fault codes `[B]`: `input_faults`)."""
     tokens, mask = slow_tokens(params["slow"], obs_slow, cfg)
     with jax.named_scope("cache_projection"):
-        return cache_projection(params["cache_projection"], tokens, mask)
+        cache = cache_projection(params["cache_projection"], tokens, mask)
+    return cache._replace(faults=slow_faults(obs_slow, cfg))

@@ -36,6 +36,9 @@ def main(argv=None) -> int:
   a = p.parse_args(argv)
   if a.task not in envs_mjx.tasks():
     p.error(f"unknown task {a.task!r}; valid tasks: {', '.join(envs_mjx.tasks())}")
+  for flag, value, low in (("--episodes", a.episodes, 1), ("--chunk", a.chunk, 1), ("--seed", a.seed, 0)):
+    if value is not None and value < low:
+      p.error(f"{flag} {value}: expected an integer >= {low}")
   t0 = time.time()
   res = check(a.task, a.episodes, a.seed, a.blind, a.chunk)
   if a.json:

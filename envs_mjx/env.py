@@ -7,6 +7,7 @@ Pure and vmappable (Brax / MuJoCo Playground style). One control step is 0.04 s 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -37,6 +38,27 @@ class EnvConfig:
   timestep: float = 0.004  # physics step; substeps = CONTROL_DT / timestep
   sensor: tactile.SensorConfig = tactile.SensorConfig()
   horizon: int | None = None  # None: the task's default
+
+  def __post_init__(self):
+    def is_int(v):
+      return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+    if not is_int(self.image_size) or self.image_size < 1:
+      raise ValueError(f"image_size={self.image_size!r}: expected an integer >= 1 (pixels per side)")
+    if self.horizon is not None and (not is_int(self.horizon) or self.horizon < 1):
+      raise ValueError(f"horizon={self.horizon!r}: expected an integer >= 1 (control steps) or None (the task's)")
+    for name in ("render", "depth"):
+      if not isinstance(getattr(self, name), bool):
+        raise ValueError(f"{name}={getattr(self, name)!r}: expected True or False")
+    if not isinstance(self.sensor, tactile.SensorConfig):
+      raise ValueError(f"sensor={self.sensor!r}: expected a tactile.SensorConfig")
+    t = self.timestep
+    number = isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+    substeps = CONTROL_DT / t if number and t > 0 else 0.0
+    # whole substeps only, so a control step stays 0.04 s (0.1 used to give 0 substeps: a frozen simulator)
+    if substeps < 1 - 1e-6 or abs(substeps - round(substeps)) > 1e-6 * substeps:
+      raise ValueError(f"timestep={t!r}: expected a positive divisor of the {CONTROL_DT} s control step "
+                       f"(e.g. 0.004 = 10 substeps, 0.002 = 20)")
 
   @property
   def substeps(self) -> int:
@@ -85,7 +107,7 @@ class Env:
     self.h = Handles(self.mj_model)
     self.mx = mjx.put_model(self.mj_model)
     self._d0 = mjx.make_data(self.mx)
-    self.horizon = cfg.horizon or spec.horizon
+    self.horizon = spec.horizon if cfg.horizon is None else cfg.horizon
     self.stage_names = spec.stage_names
     self.n_stages = len(spec.stage_names)
     self.tokenizer = language.tokenizer()
@@ -177,19 +199,21 @@ class Env:
   def step(self, state: State, action) -> State:
     """One 0.04 s control step towards the absolute 14-D target `action`.
 
-    Non-finite actions hold the last valid target and set info["nonfinite_action"].
+    Non-finite actions hold the last valid target and set info["nonfinite_action"]; so do finite ones
+    whose ramp from the last target overflows (e.g. +-3e38 angles: target - last = inf), so `data.ctrl`
+    stays finite.
     """
     action = jnp.asarray(action)
     if action.shape != (ACTION_DIM,):
       raise ValueError(f"action must have shape ({ACTION_DIM},) per env (vmap for batches), "
                        f"got {action.shape}")
-    finite = jnp.all(jnp.isfinite(action))
-    target = jnp.where(finite, self.clip_action(jnp.where(jnp.isfinite(action), action, 0.0)),
-                       state.info["target"])
+    prev = state.info["target"]
+    proposed = self.clip_action(jnp.where(jnp.isfinite(action), action, 0.0))
+    finite = jnp.all(jnp.isfinite(action)) & jnp.all(jnp.isfinite(proposed - prev))
+    target = jnp.where(finite, proposed, prev)
     m = self.spec.apply(self.h, self.mx, state.params)
     # The servo set-point ramps linearly from the last target to the new one over the substeps
     # (as a robot's interpolating controller does), so motion is smooth within a control step.
-    prev = state.info["target"]
     n = self.cfg.substeps
 
     def substep(d, i):

@@ -27,6 +27,7 @@ Conventions
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import jax
@@ -51,6 +52,16 @@ class SensorConfig:
   noise_std: float = 0.0  # N, additive Gaussian on force6d (marker2d/vt_image follow from it)
   saturation: float = 0.0  # N, clip each pad's |normal| and |tangential| (0 = off)
   dropout: float = 0.0  # probability that a pad reads zero in a frame
+
+  def __post_init__(self):
+    allowed = {"noise_std": (0.0, math.inf, "a finite number >= 0 (N)"),
+               "saturation": (0.0, math.inf, "a finite number >= 0 (N; 0 = off)"),
+               "dropout": (0.0, 1.0, "a probability in [0, 1]")}
+    for name, (lo, hi, text) in allowed.items():
+      value = getattr(self, name)
+      if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+          or not lo <= value <= hi):
+        raise ValueError(f"SensorConfig.{name}={value!r}: expected {text}")
 
 
 def _contacts(m, d):

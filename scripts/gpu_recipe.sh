@@ -3,7 +3,8 @@
 #   demos of the six tasks (parallel processes, one per task, same horizon) -> pretrain Ex0 with the recipe
 #   -> export the shipped checkpoint -> closed-loop eval on every task (parallel processes, unseen scenes).
 #   TASKS, DEMOS (per task, 256), STEPS (6000), BATCH (128), CKPT (2000), EPISODES (200), RECIPE (extra train.main
-#   flags), BUDGET (540 s for the whole call), EVAL (0: skip the eval, e.g. to run it on another machine).
+#   flags), BUDGET (540 s for the whole call), EVAL (0: skip the eval, e.g. to run it on another machine),
+#   SCENES (rendered scenes per task for grounding co-training, train/grounding.py; 0 = off).
 # $OUT gets the exported checkpoint, the eval tables, metrics and timings.
 set -uo pipefail
 source scripts/gpu_setup.sh || exit 1
@@ -17,15 +18,24 @@ for t in $TASKS; do
   [ -f "$RUN/demos_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
     --horizon 200 --chunk "${DEMOS:-256}" --out "$RUN/demos_$t" > "$RUN/gen_$t.log" 2>&1 &
 done
+SCENE_ARGS=""
+if [ "${SCENES:-0}" -gt 0 ]; then  # rendered scenes for the probe's grounding co-training (train/grounding.py)
+  for t in $TASKS; do
+    [ -f "$RUN/scenes_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "$SCENES" --seed 1000 \
+      --chunk 1024 --out "$RUN/scenes_$t" > "$RUN/scenes_$t.log" 2>&1 &
+  done
+  SCENE_ARGS="--scenes $RUN/scenes"
+fi
 wait; stamp demos
 python -c "from train.demos import merge; merge([f'$RUN/demos_{t}' for t in '$TASKS'.split()], '$RUN/demos')"
+[ -n "$SCENE_ARGS" ] && python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes_{t}' for t in '$TASKS'.split()], '$RUN/scenes')"
 # train until BUDGET s (default 540) of this call minus a reserve for export (and eval) have passed; a later call
 # with the same RUN and demos resumes from the checkpoint
 LEFT=$(( ${BUDGET:-540} - ($(date +%s) - T0) - ${RESERVE:-40} - (${EVAL:-1} ? ${EVAL_T:-300} : 0) ))
 echo "pretrain time budget: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
 python -m train.main pretrain --run "$RUN" --demos "$RUN/demos" --tasks $TASKS --steps "${STEPS:-6000}" \
   --batch "${BATCH:-128}" --ckpt-every "${CKPT:-2000}" --max-minutes "$(python -c "print(max($LEFT, 30) / 60)")" \
-  ${RECIPE:-} --no-progress 2>&1 | grep -v "Failed to import" | tee -a "$OUT_DIR/pretrain.log" | tail -5
+  $SCENE_ARGS ${RECIPE:-} --no-progress 2>&1 | grep -v "Failed to import" | tee -a "$OUT_DIR/pretrain.log" | tail -5
 stamp pretrain
 python -m train.export --model "$RUN/pretrain" --out "$OUT_DIR/checkpoint" --demos "$RUN/demos" | tee -a "$OUT_DIR/pretrain.log"
 cp "$RUN/pretrain/metrics.jsonl" "$OUT_DIR/pretrain_metrics.jsonl"

@@ -160,6 +160,7 @@ def test_checkpoint_from_before_the_options_resumes(demos, tmp_path):
     meta = json.load(open(meta_file))
     for k in ("ema_decay", "aug_shift", "state_noise", "state_dropout"):
         del meta["extra"]["train_config"][k]
+    del meta["meta_sha256"]  # as a checkpoint from before then: no meta hash either (an edit of a hashed one is refused)
     json.dump(meta, open(meta_file, "w"))
     state, _ = train_stage(run, cfg, tcfg, ds, mesh, progress=False)
     assert int(state.step) == 2 and state.ema is None

@@ -1,5 +1,7 @@
 """The replay rung and the evaluation seeds: the demos' actions replayed open loop from the demos' keys
 reproduce the demos; eval episodes are new scenes for a new seed and the demos' scenes with --on-demos."""
+import os
+
 import numpy as np
 import pytest
 
@@ -64,7 +66,9 @@ def test_eval_keys_follow_the_seed_and_the_demo_seed():
 
 
 def test_eval_seed_flags_reach_the_eval_config(tmp_path, monkeypatch):
-    base = ["eval", "--run", str(tmp_path), "--models", "some/ckpt", "--eval-tasks", TASK, "--episodes", "3"]
+    monkeypatch.chdir(tmp_path)
+    os.makedirs("some/ckpt")  # eval checks that its --models exist before any work
+    base = ["eval", "--run", str(tmp_path / "run"), "--models", "some/ckpt", "--eval-tasks", TASK, "--episodes", "3"]
     ecfg = cli.eval_config(cli.parse_args(base + ["--seed", "2"]))
     assert ecfg.seed == 1002 and ecfg.demo_seed is None and ecfg.episodes == 3
     ecfg = cli.eval_config(cli.parse_args(base + ["--eval-seed", "7", "--on-demos", "5"]))

@@ -17,8 +17,10 @@ from train.trainer import load_policy
 
 
 def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: str, *, touch=None,
-                    progress: bool = True) -> list[dict]:
-    """Evaluate every checkpoint of `paths` on every task of `tasks`; print and write the table to `out`."""
+                    progress: bool = True, video: int = 0) -> list[dict]:
+    """Evaluate every checkpoint of `paths` on every task of `tasks`; print and write the table to `out`.
+
+    `video` N > 0: also write N episode videos per task and model to `out/videos` (train/video.py)."""
     policies = [(p, load_policy(p)) for p in paths]
     evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({lp.cfg.variant})", "path": p,
               "variant": lp.cfg.variant, "config": lp.cfg.name, "train_steps": lp.meta["step"], "tasks": {}}
@@ -31,6 +33,12 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     for ti, task in enumerate(tasks):
         env = envs_mjx.make(task, image_size=policies[0][1].cfg.image_size)
         for e, (path, lp), modes in zip(evals, policies, modes_of):
+            # demo-key resets are salted by the registry task id, as envs_mjx.generate salts them
+            index = tasks_lib.task_id(task) if ecfg.demo_seed is not None else ti
+            if video > 0:
+                from train.video import write_videos
+                files = write_videos(env, lp, ecfg, task, index, e["label"], video, os.path.join(out, "videos"))
+                print(f"[eval] videos: {', '.join(files)}")
             # finished (model, task) parts are kept, so a run cut off by a time limit resumes
             tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, ti,
                               dataclasses.asdict(ecfg), modes], sort_keys=True)
@@ -41,8 +49,6 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                 continue
             t0 = time.perf_counter()
             rollout = make_rollout(env, lp.cfg, ecfg, lp.stats)
-            # demo-key resets are salted by the registry task id, as envs_mjx.generate salts them
-            index = tasks_lib.task_id(task) if ecfg.demo_seed is not None else ti
             e["tasks"][task] = evaluate_task(rollout, lp.params, env, index, ecfg, modes, progress=bar)
             timings[f"{task}/{e['label']}"] = round(time.perf_counter() - t0, 1)
             os.makedirs(os.path.dirname(part), exist_ok=True)

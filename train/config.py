@@ -5,6 +5,7 @@ Model configs live in atvla_jax.config; a run pairs one with a TrainConfig per s
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from train.augment import make_augment
 from train.optimizer import AdamWConfig
@@ -30,6 +31,7 @@ class TrainConfig:
     aug_shift: int = 0         # random shift of each camera image by up to this many pixels (edge padding)
     state_noise: float = 0.0   # std of Gaussian noise on the normalized state
     state_dropout: float = 0.0  # probability per sample of zeroing the whole normalized state
+    grounding_batch: int = 0   # rendered scenes per step for the probe's co-training (train/grounding.py); 0 = off
 
     def __post_init__(self):
         checks = {"ema_decay": 0.0 <= self.ema_decay < 1.0, "aug_shift": self.aug_shift >= 0,
@@ -38,6 +40,18 @@ class TrainConfig:
         if bad:
             raise ValueError(f"TrainConfig: {', '.join(bad)} out of range (ema_decay and state_dropout in [0, 1), "
                              "aug_shift and state_noise >= 0)")
+        # a stage of 0 steps or a batch of 0 would train nothing, silently
+        for name, low in {"steps": 1, "batch_size": 1, "warmup_steps": 0, "log_every": 1, "ckpt_every": 0,
+                          "seed": 0}.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"TrainConfig: {name}={value!r}: expected an integer >= {low}")
+        for name, (ok, allowed) in {"lr": (lambda x: x > 0, "> 0"), "min_lr_ratio": (lambda x: 0 <= x <= 1, "in [0, 1]"),
+                                    "weight_decay": (lambda x: x >= 0, ">= 0"), "b2": (lambda x: 0 < x < 1, "in (0, 1)"),
+                                    "clip_norm": (lambda x: True, "(<= 0: off)")}.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+                raise ValueError(f"TrainConfig: {name}={value!r}: expected a finite number {allowed}")
 
     def adamw(self) -> AdamWConfig:
         return AdamWConfig(lr=self.lr, warmup_steps=self.warmup_steps, total_steps=self.steps,

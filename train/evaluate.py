@@ -40,6 +40,17 @@ class EvalConfig:
     demo_seed: int | None = None  # set: reset episode i from the demo key of `envs_mjx.generate --seed demo_seed`
     # (episode i of the demos, same scene) instead of a key drawn from `seed`: the "memorize" rung
 
+    def __post_init__(self):
+        low = {"episodes": 1, "batch": 1, "horizon": 0, "exec_steps": 1, "slow_ratio": 1, "seed": 0}
+        for name, lo in low.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+                raise ValueError(f"EvalConfig: {name}={value!r}: expected an integer >= {lo}")
+        if self.demo_seed is not None and (not isinstance(self.demo_seed, (int, np.integer)) or self.demo_seed < 0):
+            raise ValueError(f"EvalConfig: demo_seed={self.demo_seed!r}: expected None or an integer >= 0")
+        if not 0.0 <= self.dropout_p <= 1.0:
+            raise ValueError(f"EvalConfig: dropout_p={self.dropout_p!r}: expected a probability in [0, 1]")
+
 
 def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
     """{mode: keep probability}; a model without touch has a single mode."""
@@ -48,8 +59,11 @@ def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
     return {"with": 1.0, "zeros": 0.0, "dropout": 1.0 - ecfg.dropout_p}
 
 
-def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
+def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, record: bool = False):
     """jit(params, keys [B], reset_keys [B], keep_prob) -> (reached [B, n_stages] bool, diagnostics {name: [B]}).
+
+    `record`: a third output, per control step {images, force6d, contact, gate_prob, gate_on, stage, slow_refresh}
+    `[B, T, ...]` (what `train.video` draws).
 
     The normalization stats enter as traced arguments, not constants, so two models of one config compile to
     the same program (one compile per task and config, reused through the persistent compilation cache)."""
@@ -95,15 +109,20 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats):
                 contact = s.obs["contact"] > 0.5
                 diag = {**diag, "gate_on": diag["gate_on"] + gate_on, "contact": diag["contact"] + contact,
                         "gate_agrees": diag["gate_agrees"] + (gate_on == contact)}
-                return (s, reached | s.success, diag), None
+                rec = None if not record else {
+                    "images": s.obs["images"], "force6d": s.obs["tactile"]["force6d"], "contact": s.obs["contact"],
+                    "gate_prob": prob[0], "gate_on": gate_on, "stage": s.stage, "slow_refresh": refresh}
+                return (s, reached | s.success, diag), rec
 
-            (s, reached, diag), _ = jax.lax.scan(control_step, (s, reached, diag), chunk[:n_exec])
-            return (s, cache, since, gate_on, reached, diag, key), None
+            (s, reached, diag), rec = jax.lax.scan(control_step, (s, reached, diag), chunk[:n_exec])
+            return (s, cache, since, gate_on, reached, diag, key), rec
 
         carry = (s, cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), s.success, diag0, key)
-        (s, _, _, _, reached, diag, _), _ = jax.lax.scan(tick, carry, None, length=ticks)
+        (s, _, _, _, reached, diag, _), recs = jax.lax.scan(tick, carry, None, length=ticks)
         steps = float(ticks * n_exec)
         diag = {k: v / (ticks if k == "slow_calls" else steps) for k, v in diag.items()}
+        if record:  # [ticks, n_exec, ...] -> [T, ...]
+            return reached, diag, jax.tree.map(lambda x: x.reshape(ticks * n_exec, *x.shape[2:]), recs)
         return reached, diag
 
     relative = stats.relative_actions

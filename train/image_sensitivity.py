@@ -9,6 +9,11 @@ and the mean per-step position difference of the right and left grippers is repo
 of the order of the spread of the demos' chunks (`target_mm`: |target_i - target_j| of the same pairs); a
 "copycat" policy that predicts from the state alone has `image_mm` ~ 0. `cache_change` is the relative
 norm of the change of the SlowCache keys and values under the swap, `image_change` that of the images.
+`error_mm` is the open-loop error of the sampled chunk against the demo's. With a privileged probe
+(`cfg.aux_privileged`) and a privileged dataset, `probe_object_mm` / `probe_goal_mm` are how far the probe's
+readout of the slow tokens is from the true object position (xyz) and goal (xy) of one-arm tasks (for
+two-arm tasks, the left and the first two coordinates of the right target). Run it on held-out demos (another
+`--seed`) beside the training demos to see whether perception and actions generalize.
 
     python -m train.image_sensitivity --model RUN/pretrain --demos DIR [--frames 64] [--json PATH]
 """
@@ -49,7 +54,14 @@ def _measure(params, batch, key, cfg, stats):
     sw, _ = policy.model.fast_stream(params, cache_sw, fast, k1, cfg)
     re, _ = policy.model.fast_stream(params, cache, fast, k2, cfg)
     target = batch["actions"]
-    return {
+    probe = {}
+    if "privileged_probe" in params and "aux_privileged" in batch:  # how well the slow tokens locate the object
+        tokens, mask = policy.model.slow_tokens(params["slow"], slow, cfg)
+        err = (policy.model.privileged_probe(params["privileged_probe"], tokens, mask) - batch["aux_privileged"])
+        err = err * jnp.asarray(stats.privileged_std)  # world units (m; cos/sin for the yaw slots)
+        probe = {"probe_object_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, :3], axis=-1)),
+                 "probe_goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
+    return {**probe,
         "image_mm": _pos_mm(own - sw, stats),
         "noise_mm": _pos_mm(own - re, stats),
         "target_mm": _pos_mm(target - jnp.roll(target, 1, axis=0), stats),
@@ -71,6 +83,11 @@ def probe_batch(dataset, frames: int, cfg: policy.Config, stats: NormStats, seed
     return to_model_batch(jax.tree.map(jnp.asarray, host))
 
 
+def _fields(root: str) -> dict:
+    with open(f"{root}/manifest.json") as f:
+        return json.load(f).get("fields", {})
+
+
 def main(argv=None) -> int:
     from train.dataset import DemoDataset
     from train.trainer import load_policy
@@ -84,7 +101,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     lp = load_policy(a.model)
     ds = DemoDataset(a.demos, tasks=a.tasks or lp.meta["extra"].get("tasks"),
-                     tactile_format=lp.cfg.tactile_format if lp.cfg.uses_touch else None)
+                     tactile_format=lp.cfg.tactile_format if lp.cfg.uses_touch else None,
+                     privileged=lp.cfg.reads_privileged and "privileged" in _fields(a.demos))
     batch = probe_batch(ds, a.frames, lp.cfg, lp.stats, seed=a.seed)
     out = image_sensitivity(lp.params, batch, jax.random.PRNGKey(a.seed), lp.cfg, lp.stats)
     out.update(model=a.model, demos=a.demos, frames=a.frames, step=lp.meta.get("step"))

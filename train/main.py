@@ -63,7 +63,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
     g.add_argument("--train-slow", action="store_true", help="fine-tune the slow stream too (default: frozen)")
     g.add_argument("--init", default=None, help="pretrained checkpoint or stage folder (default: RUN/pretrain; the "
-                   f"`all` run: the shipped {SHIPPED_NAME} unless --from-scratch)")
+                   f"`all` run: the shipped {SHIPPED_NAME} unless --from-scratch); with the `pretrain` stage: "
+                   "warm-start pretraining from it")
     g.add_argument("--from-scratch", action="store_true",
                    help="`all`: the whole story from demos on (pretrain here) instead of fine-tuning the shipped checkpoint")
     g.add_argument("--relative-actions", action="store_true",
@@ -80,6 +81,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--ema", type=float, default=None, metavar="DECAY",
                    help="keep an EMA of the weights with this decay (e.g. 0.999; warmed up as min(d, (1+s)/(10+s))); "
                         "eval and fine-tuning then use the average (default: the preset, off)")
+    g.add_argument("--scenes", default=None, metavar="DIR",
+                   help="pretrain: co-train the privileged probe on these rendered scenes (python -m envs_mjx.scenes; "
+                        "train/grounding.py), --grounding-batch of them per step")
+    g.add_argument("--grounding-batch", type=int, default=None, metavar="N",
+                   help="scenes per step with --scenes (default: half the batch)")
     g.add_argument("--aug-shift", type=int, default=None, metavar="PIXELS",
                    help="random shift of each camera image by up to this many pixels, edge-padded (default: off)")
     g.add_argument("--state-noise", type=float, default=None, metavar="STD",
@@ -103,7 +109,116 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--on-demos", type=int, default=None, metavar="SEED",
                    help="reset episode i from demo i's key of `envs_mjx.generate --seed SEED` (the training scenes: "
                         "the memorize rung; policy keys still come from --eval-seed)")
-    return p.parse_args(argv)
+    g.add_argument("--video", type=int, default=0, metavar="N",
+                   help="also write N episode videos per task and model to RUN/eval/videos (train/video.py; one more "
+                        "compile per task and model)")
+    return validate(p.parse_args(argv), p)
+
+
+def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
+    """Every argument checked before any work (demos, compiles, folders): `p.error` exits naming the flag, the value
+    and what is allowed (issue 14)."""
+    import math
+    from train import policy
+    counts = {"--devices": (args.devices, 0), "--seed": (args.seed, 0), "--demo-episodes": (args.demo_episodes, 1),
+              "--pretrain-steps": (args.pretrain_steps, 1), "--finetune-steps": (args.finetune_steps, 1),
+              "--steps": (args.steps, 1), "--batch": (args.batch, 1), "--ckpt-every": (args.ckpt_every, 0),
+              "--aug-shift": (args.aug_shift, 0), "--episodes": (args.episodes, 1), "--eval-batch": (args.eval_batch, 1),
+              "--grounding-batch": (args.grounding_batch, 1),
+              "--horizon": (args.horizon, 0), "--exec-steps": (args.exec_steps, 1), "--eval-seed": (args.eval_seed, 0),
+              "--on-demos": (args.on_demos, 0), "--video": (args.video, 0)}
+    for flag, (value, low) in counts.items():
+        if value is not None and value < low:
+            p.error(f"{flag} {value}: expected an integer >= {low}")
+    numbers = {"--lr": (args.lr, lambda x: x > 0, "> 0"), "--max-minutes": (args.max_minutes, lambda x: x > 0, "> 0"),
+               "--ema": (args.ema, lambda x: 0 <= x < 1, "in [0, 1)"),
+               "--state-noise": (args.state_noise, lambda x: x >= 0, ">= 0"),
+               "--state-dropout": (args.state_dropout, lambda x: 0 <= x < 1, "in [0, 1)")}
+    for flag, (value, ok, allowed) in numbers.items():
+        if value is not None and not (math.isfinite(value) and ok(value)):
+            p.error(f"{flag} {value}: expected a finite number {allowed}")
+    configs = sorted(policy.model_config_lib.CONFIGS)
+    if args.config not in configs:
+        p.error(f"--config {args.config!r}: expected one of {', '.join(configs)}")
+    for variant in args.variant:
+        try:
+            policy.resolve_variant(variant, args.format)
+        except ValueError as e:
+            p.error(f"--variant: {e}")
+    for flag, names in (("--tasks", args.tasks), ("--finetune-tasks", args.finetune_tasks),
+                        ("--eval-tasks", args.eval_tasks)):
+        bad = [t for t in names or [] if t not in ALL_TASKS]
+        if bad:
+            p.error(f"{flag} {' '.join(bad)}: unknown task; expected some of {', '.join(ALL_TASKS)}")
+    from train.config import RECIPE_MODEL
+    try:  # the --set overrides on the pretrain config and on each fine-tune variant's
+        policy.with_overrides(policy.make_config(args.config, "Ex0", **({} if args.plain else RECIPE_MODEL)), args.set)
+        for variant in args.variant:
+            policy.with_overrides(policy.make_config(args.config, variant, args.format), args.set)
+    except ValueError as e:
+        p.error(f"--set: {e}")
+    _validate_paths(args, p)
+    training = [s for s in ("pretrain", "finetune") if args.stage in ("all", s)]
+    if training:
+        import jax
+        have = jax.local_device_count()
+        n = args.devices or have
+        if n > have:
+            p.error(f"--devices {args.devices}: only {have} local device(s)")
+        for stage in training:
+            try:
+                tcfg = _tcfg(args, stage, args.steps if args.stage == stage else getattr(args, f"{stage}_steps"))
+            except SystemExit as e:
+                p.error(str(e))
+            if tcfg.batch_size % n:
+                p.error(f"--batch {tcfg.batch_size}: expected a multiple of the {n} devices of the mesh (--devices)")
+    return args
+
+
+def _validate_paths(args, p) -> None:
+    """Run folder, demo folder, init checkpoint and evaluated models exist (or can be made) before any work."""
+    def creatable(path):  # a folder that exists, or whose nearest existing ancestor is a writable folder
+        path = os.path.abspath(path)
+        while not os.path.exists(path):
+            path = os.path.dirname(path)
+        return os.path.isdir(path) and os.access(path, os.W_OK)
+
+    if os.path.exists(args.run) and not os.path.isdir(args.run):
+        p.error(f"--run {args.run}: exists and is not a folder")
+    if not creatable(args.run):
+        p.error(f"--run {args.run}: cannot be created (no writable folder above it)")
+    demos = demos_dir(args)
+    manifest = os.path.join(demos, "manifest.json")
+    what = f"--demos {args.demos}" if args.demos else f"demo folder {demos}"
+    if args.stage in ("pretrain", "finetune"):
+        if not os.path.isfile(manifest):
+            p.error(f"{what}: no manifest.json there (make demos first: `python -m train.main demos --run {args.run}`, "
+                    "or pass --demos DIR of an existing demo folder)")
+        with open(manifest) as f:
+            have = json.load(f).get("tasks", [])
+        for flag, names in (("--tasks", args.tasks), ("--finetune-tasks", args.finetune_tasks)):
+            missing = [t for t in names or [] if t not in have]
+            if missing:
+                p.error(f"{flag} {' '.join(missing)}: not in the demos of {demos} (tasks: {', '.join(have)})")
+    elif args.stage in ("all", "demos") and not os.path.isfile(manifest):
+        if (os.path.exists(demos) and not os.path.isdir(demos)) or not creatable(demos):
+            p.error(f"{what}: not a folder the demos can be written to")
+    if args.init is not None:
+        from train import checkpoint
+        init = os.path.join(args.init, "ckpt") if os.path.isdir(os.path.join(args.init, "ckpt")) else args.init
+        if not (os.path.isfile(os.path.join(init, "meta.json")) or checkpoint.latest(init)):
+            p.error(f"--init {args.init}: no checkpoint there (expected a stage folder with ckpt/step_N/ or a "
+                    "checkpoint folder with meta.json)")
+    if args.stage == "finetune" and args.init is None and not os.path.isdir(os.path.join(args.run, "pretrain")):
+        p.error(f"finetune: no {os.path.join(args.run, 'pretrain')} to start from (pretrain first, or pass --init PATH, "
+                f"e.g. --init {SHIPPED_NAME})")
+    if args.stage == "eval":
+        from train import policy
+        models = args.models or [f"finetune_{policy.resolve_variant(v, args.format)}" for v in args.variant]
+        missing = [m for m in models if not (os.path.exists(os.path.join(args.run, m)) or os.path.exists(m))]
+        if missing:
+            p.error(f"--models {' '.join(missing)}: neither a folder under --run {args.run} nor a path"
+                    + ("" if args.models else " (the default: the fine-tuned --variant stages)"))
 
 
 class Timer:
@@ -145,8 +260,9 @@ def model_config(args, variant: str, tactile_format=None):
 def with_set(args, build):
     """The config `build()` makes, with the --set overrides (a bad field or value exits naming it)."""
     from train import policy
+    cfg = build()  # not under the try: an error of --config / --variant is not one of --set (validate checks them)
     try:
-        return policy.with_overrides(build(), args.set)
+        return policy.with_overrides(cfg, args.set)
     except ValueError as e:
         raise SystemExit(f"--set: {e}") from e
 
@@ -167,6 +283,8 @@ def _tcfg(args, stage: str, steps: int | None):
                               ("state_dropout", args.state_dropout), ("ckpt_every", args.ckpt_every)) if v is not None}
     if stage == "pretrain" and not args.plain and args.ema is None:
         over.update(RECIPE_TRAIN)
+    if stage == "pretrain" and args.scenes:
+        over["grounding_batch"] = args.grounding_batch or max(1, over.get("batch_size") or preset(args.config, stage).batch_size) // 2
     if stage == "finetune" and args.train_slow:
         over["freeze_slow"] = False
     try:
@@ -190,12 +308,26 @@ def stage_pretrain(args, mesh) -> str:
                           privileged=cfg.reads_privileged)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
+    grounding = None
+    if args.scenes:
+        from train.grounding import GroundingSource
+        if not cfg.aux_privileged:
+            raise SystemExit("--scenes co-trains the privileged probe: use the recipe (not --plain) or "
+                             "--set aux_privileged=1")
+        grounding = GroundingSource(args.scenes, dataset.tasks, cfg.image_size)
+        print(f"[pretrain] grounding co-training: {tcfg.grounding_batch} of {grounding.num_scenes} scenes "
+              f"({args.scenes}) per step", flush=True)
     print(f"[pretrain] {cfg.name} Ex0{'' if args.plain else ' (recipe)'}, "
           f"{'relative' if relative_actions(args) else 'absolute'} actions, on "
           f"{len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
+    init = None
+    if args.stage == "pretrain" and args.init:  # warm start: every matching leaf, and the init's norm stats
+        from train.trainer import load_policy
+        init = load_policy(args.init)
+        print(f"[pretrain] warm start from {args.init} (step {init.meta.get('step')}, {init.weights} weights)")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
-                max_seconds=max_seconds(args))
+                max_seconds=max_seconds(args), grounding=grounding, init_from=init)
     return out
 
 
@@ -256,11 +388,14 @@ def stage_eval(args, models: list[str] | None = None) -> list[dict]:
     paths = [os.path.join(args.run, m) if os.path.exists(os.path.join(args.run, m)) else m for m in models]
     ecfg = eval_config(args)
     return evaluate_models(paths, args.eval_tasks, ecfg, os.path.join(args.run, "eval"), touch=args.touch,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, video=args.video)
 
 
 def setup_jax(args) -> None:
-    """Process-wide JAX settings of the CLI (never at import): the persistent compilation cache."""
+    """Process-wide JAX settings of the CLI (never at import): the simulator's XLA:CPU flag (envs_mjx sets it on
+    import, which must come before JAX starts its backends; every stage may touch the envs), the persistent
+    compilation cache."""
+    import envs_mjx  # noqa: F401
     if args.compile_cache:
         import jax
         jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.compile_cache))
@@ -270,8 +405,7 @@ def setup_jax(args) -> None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     setup_jax(args)
-    os.makedirs(args.run, exist_ok=True)
-    timer = Timer(args.run)
+    timer = Timer(args.run)  # RUN is made by the first stage that writes to it: a failing call leaves no empty one
     t_all = time.perf_counter()
     mesh = None
     stages = ("demos", "pretrain", "finetune", "eval") if args.stage == "all" else (args.stage,)

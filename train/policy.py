@@ -43,16 +43,29 @@ def make_config(name: str, variant: str = "Ex3", tactile_format: str | None = No
     return model_config_lib.get(name, variant=resolve_variant(variant, tactile_format), **overrides)
 
 
+_BOOLS = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
+
+
 def with_overrides(cfg: Config, items) -> Config:
-    """`cfg` with "field=value" overrides, each value parsed as the field's type."""
+    """`cfg` with "field=value" overrides, each value parsed as the field's type (a bad one names the field)."""
     types = {f.name: type(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
     over = {}
     for item in items:
-        name, _, value = item.partition("=")
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"{item!r}: expected FIELD=VALUE")
         if name not in types:
             raise ValueError(f"{item}: no model config field {name!r}")
         kind = types[name]
-        over[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+        if kind is bool:
+            if value.lower() not in _BOOLS:
+                raise ValueError(f"{item}: {name} expects true or false (or 1/0, yes/no), got {value!r}")
+            over[name] = _BOOLS[value.lower()]
+            continue
+        try:
+            over[name] = kind(value)
+        except ValueError:
+            raise ValueError(f"{item}: {name} expects {'an integer' if kind is int else 'a number'}, got {value!r}") from None
     return dataclasses.replace(cfg, **over)
 
 
@@ -61,7 +74,15 @@ def config_to_json(cfg: Config) -> dict:
 
 
 def config_from_json(d: dict) -> Config:
-    return Config(**d)
+    """The model config of a checkpoint's JSON (ValueError naming an unknown or out-of-range field)."""
+    fields = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"model_config: unknown fields {unknown} (a newer or edited checkpoint?)")
+    try:
+        return Config(**d)
+    except ValueError as e:
+        raise ValueError(f"model_config: {e}") from e
 
 
 _init_jit = jax.jit(model.init, static_argnums=1)  # one compiled init (eager init dispatches ~1000 tiny ops)

@@ -92,13 +92,14 @@ def load_policy(path: str, weights: str = "auto") -> LoadedPolicy:
 def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDataset, mesh, *,
                 init_from: LoadedPolicy | None = None, stats: NormStats | None = None,
                 until: int | None = None, progress: bool = True, desc: str = "train",
-                max_seconds: float | None = None) -> tuple[TrainState, NormStats]:
+                max_seconds: float | None = None, grounding=None) -> tuple[TrainState, NormStats]:
     """Train `cfg` on `dataset` for `tcfg.steps` (resuming from `out/ckpt` when present).
 
     `init_from`: pretrained weights copied into every matching leaf (new tactile/gate leaves fresh) and
-    its normalization stats reused; `load_policy` gives the init checkpoint's EMA when it has one. `until`
-    stops early after that step (the schedule stays tcfg.steps); so does `max_seconds` of training wall time
-    (then the checkpoint is saved and a later call with the same arguments resumes). A non-finite loss stops
+    its normalization stats reused; `load_policy` gives the init checkpoint's EMA when it has one.
+    `grounding`: a `train.grounding.GroundingSource` whose scenes join every batch (`tcfg.grounding_batch` of
+    them) for the privileged probe's co-training. `until` stops early after that step (the schedule stays
+    tcfg.steps); so does `max_seconds` of training wall time (then the checkpoint is saved and a later call with the same arguments resumes). A non-finite loss stops
     training with `NonFiniteLoss` naming the step and the batch's episodes (nothing of that state is saved).
     """
     sharding.check_batch_size(tcfg.batch_size, mesh)
@@ -144,8 +145,16 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
         return state, stats
     step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg), optimizer, mesh, trainable,
                               augment=tcfg.augment(), ema_decay=tcfg.ema_decay)
-    make_batch = lambda step: dataset.sample(np.random.default_rng([tcfg.seed, step]), tcfg.batch_size,
-                                             cfg.chunk, cfg.dual_stream, stats)
+    if tcfg.grounding_batch and (grounding is None or not cfg.aux_privileged):
+        raise ValueError(f"grounding_batch={tcfg.grounding_batch} needs a scenes source and a model with the "
+                         "privileged probe (aux_privileged > 0)")
+
+    def make_batch(step):
+        rng = np.random.default_rng([tcfg.seed, step])
+        batch = dataset.sample(rng, tcfg.batch_size, cfg.chunk, cfg.dual_stream, stats)
+        if tcfg.grounding_batch:
+            batch["grounding"] = grounding.sample(rng, tcfg.grounding_batch, stats)
+        return batch
     batches = prefetch(make_batch, range(start, stop), lambda b: sharding.put_batch(b, mesh))
     probe = probe_batch(dataset, SWAP_FRAMES, cfg, stats) if "images" in dataset.data else None
     with JsonlWriter(os.path.join(out, "metrics.jsonl")) as writer:

@@ -1,0 +1,139 @@
+"""Rendered scenes without demonstrations: the cameras, instruction and target pose of freshly reset episodes.
+
+A scripted demo costs a whole episode of physics; a scene is one reset and one render, ~100x cheaper, so
+tens of thousands of layouts fit where a few hundred demos do. They are the grounding data of the slow
+stream (the VLM stand-in): which object the instruction names and where it is, and where it goes
+(`obs["privileged"]`). Scene i of a task uses the key fold_in(fold_in(PRNGKey(seed), task_id), i), as
+`envs_mjx.generate` does for demo i, so pick a seed the demos and evals do not use.
+
+    python -m envs_mjx.scenes --task NAME|all --scenes N --seed S --out DIR [--chunk 256] [--image-size 32]
+
+Writes DIR/<task>.npz: images uint8 [N, 3, H, W, 3], instruction int32 [N, 16], privileged float32 [N, 8],
+state float32 [N, 14]; DIR/manifest.json names the tasks, counts, seed and image size.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+FIELDS = ("images", "instruction", "privileged", "state")
+
+
+def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int = 256,
+                  progress: bool = True) -> dict:
+  """The reset observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time."""
+  import jax
+  from tqdm import tqdm
+
+  import envs_mjx
+  import envs_mjx.tasks as tasks_lib
+  from envs_mjx.rollout import to_uint8
+
+  if n < 1 or chunk < 1:
+    raise ValueError(f"render_scenes: n={n} and chunk={chunk} must be >= 1")
+  env = envs_mjx.make(task, image_size=image_size)
+  base = jax.random.fold_in(jax.random.PRNGKey(seed), tasks_lib.task_id(task))
+
+  @jax.jit
+  def reset(ids):
+    obs = jax.vmap(lambda i: env.reset(jax.random.fold_in(base, i)).obs)(ids)
+    return {**{k: obs[k] for k in FIELDS if k != "images"}, "images": to_uint8(obs["images"])}
+
+  parts = {k: [] for k in FIELDS}
+  for start in tqdm(range(0, n, chunk), desc=f"scenes {task}", unit="chunk", disable=not progress):
+    ids = np.arange(start, start + chunk, dtype=np.int32)  # a full chunk (one compile); the tail is cut below
+    out = jax.device_get(reset(ids))
+    for k in FIELDS:
+      parts[k].append(np.asarray(out[k])[: n - start])
+  return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def write_scenes(tasks, n: int, seed: int, out: str, image_size: int = 32, chunk: int = 256,
+                 progress: bool = True) -> dict:
+  os.makedirs(out, exist_ok=True)
+  manifest = {"tasks": list(tasks), "scenes": n, "seed": seed, "image_size": image_size, "files": {}}
+  for task in tasks:
+    arrays = render_scenes(task, n, seed, image_size, chunk, progress)
+    bad = ~np.isfinite(arrays["privileged"]).all(1) | ~np.isfinite(arrays["state"]).all(1)
+    if bad.any():
+      raise ValueError(f"{task}: scenes {np.flatnonzero(bad)[:10].tolist()} have non-finite reset values")
+    np.savez(os.path.join(out, f"{task}.npz"), **arrays)
+    manifest["files"][task] = f"{task}.npz"
+  with open(os.path.join(out, "manifest.json"), "w") as f:
+    json.dump(manifest, f, indent=1)
+  return manifest
+
+
+def merge_scenes(roots, out: str) -> dict:
+  """One scenes folder `out` whose manifest points at the task files of every folder of `roots` (e.g. one task
+  each, rendered by parallel processes); the files stay where they are. Same image size required."""
+  manifests = []
+  for r in roots:
+    with open(os.path.join(r, "manifest.json")) as f:
+      manifests.append(json.load(f))
+  sizes = {m["image_size"] for m in manifests}
+  if len(sizes) > 1:
+    raise ValueError(f"scenes {list(roots)} differ in image size: {sorted(sizes)}")
+  os.makedirs(out, exist_ok=True)
+  merged = {"tasks": [], "scenes": min(m["scenes"] for m in manifests), "seed": [m["seed"] for m in manifests],
+            "image_size": sizes.pop(), "files": {}, "merged_from": [os.path.abspath(r) for r in roots]}
+  for r, m in zip(roots, manifests):
+    for t in m["tasks"]:
+      if t in merged["files"]:
+        raise ValueError(f"task {t} appears in more than one of {list(roots)}")
+      merged["tasks"].append(t)
+      merged["files"][t] = os.path.relpath(os.path.join(r, m["files"][t]), out)
+  with open(os.path.join(out, "manifest.json"), "w") as f:
+    json.dump(merged, f, indent=1)
+  return merged
+
+
+def is_scenes(root: str) -> bool:
+  """Whether `root` is a scenes folder (not a demo folder)."""
+  with open(os.path.join(root, "manifest.json")) as f:
+    return "scenes" in json.load(f)
+
+
+def load_scenes(root: str, tasks=None) -> dict:
+  """The arrays of `root` for `tasks` (default: all), concatenated, plus `task` names per scene."""
+  with open(os.path.join(root, "manifest.json")) as f:
+    manifest = json.load(f)
+  tasks = list(tasks) if tasks else manifest["tasks"]
+  missing = sorted(set(tasks) - set(manifest["tasks"]))
+  if missing:
+    raise ValueError(f"scenes {root} lack tasks {missing} (has {manifest['tasks']})")
+  parts = {k: [] for k in FIELDS}
+  for t in tasks:
+    with np.load(os.path.join(root, manifest["files"][t])) as z:
+      for k in FIELDS:
+        parts[k].append(z[k])
+  return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def main(argv=None) -> int:
+  import envs_mjx
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--task", required=True, help=f"'all' or one of: {', '.join(envs_mjx.tasks())}")
+  p.add_argument("--scenes", type=int, default=4096, help="per task")
+  p.add_argument("--seed", type=int, default=1000)
+  p.add_argument("--out", required=True)
+  p.add_argument("--chunk", type=int, default=256)
+  p.add_argument("--image-size", type=int, default=32)
+  a = p.parse_args(argv)
+  tasks = envs_mjx.tasks() if a.task == "all" else [a.task]
+  if a.task != "all" and a.task not in envs_mjx.tasks():
+    p.error(f"--task {a.task!r}: choose 'all' or one of {', '.join(envs_mjx.tasks())}")
+  for name, v in (("--scenes", a.scenes), ("--chunk", a.chunk), ("--image-size", a.image_size)):
+    if v < 1:
+      p.error(f"{name} {v}: expected >= 1")
+  write_scenes(tasks, a.scenes, a.seed, a.out, a.image_size, min(a.chunk, a.scenes))
+  print(f"wrote {a.scenes} scenes per task of {', '.join(tasks)} to {a.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

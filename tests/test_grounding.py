@@ -1,0 +1,124 @@
+"""Grounding co-training (train/grounding.py): rendered scenes (envs_mjx/scenes.py) join the batches for the
+privileged probe; the loss term is the probe's error on them; the perception rung (train/perception.py) runs."""
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from train import policy, sharding
+from train.config import TrainConfig
+from train.dataset import DemoDataset, to_model_batch
+from train.grounding import GroundingSource
+from train.synthetic import write_synthetic_shards
+from train.trainer import train_stage
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_train_tiny import TINY  # noqa: E402
+
+
+def _fake_scenes(root, tasks=("stamp", "pick_place"), n=5, image_size=16, seed=0):
+    rng = np.random.default_rng(seed)
+    os.makedirs(root, exist_ok=True)
+    for t in tasks:
+        np.savez(os.path.join(root, f"{t}.npz"),
+                 images=rng.integers(0, 256, (n, 3, image_size, image_size, 3), dtype=np.uint8),
+                 instruction=rng.integers(1, 50, (n, 16)).astype(np.int32),
+                 privileged=rng.normal(size=(n, 8)).astype(np.float32), state=np.zeros((n, 14), np.float32))
+    with open(os.path.join(root, "manifest.json"), "w") as f:
+        json.dump({"tasks": list(tasks), "scenes": n, "seed": seed, "image_size": image_size,
+                   "files": {t: f"{t}.npz" for t in tasks}}, f)
+    return root
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("g")
+    demos = write_synthetic_shards(str(root / "demos"), episodes=3, horizon=10, image_size=16)
+    return demos, _fake_scenes(str(root / "scenes"))
+
+
+def test_grounding_loss_is_the_probe_error_on_the_scenes(data):
+    demos, scenes = data
+    cfg = policy.make_config("sim_small", "Ex0", aux_privileged=1.0, **TINY)
+    ds = DemoDataset(demos, tactile_format=None, privileged=True)
+    src = GroundingSource(scenes, ds.tasks, cfg.image_size)
+    assert src.num_scenes == 10
+    rng = np.random.default_rng(0)
+    host = ds.sample(rng, 4, cfg.chunk, cfg.dual_stream)
+    plain = to_model_batch(jax.tree.map(np.asarray, host))
+    host["grounding"] = src.sample(rng, 3, ds.stats)
+    batch = to_model_batch(jax.tree.map(np.asarray, host))
+    assert batch["grounding"]["slow"]["images"].dtype == np.float32  # converted like the demo images
+    params = policy.init_params(jax.random.PRNGKey(0), cfg)
+    key = jax.random.PRNGKey(1)
+    total, m = policy.loss(params, batch, key, cfg)
+    total0, m0 = policy.loss(params, plain, key, cfg)
+    g = batch["grounding"]
+    tokens, mask = policy.model.slow_tokens(params["slow"], g["slow"], cfg)
+    want = policy.model.probe_loss(policy.model.privileged_probe(params["privileged_probe"], tokens, mask), g["target"])
+    np.testing.assert_allclose(m["grounding_loss"], want, rtol=1e-5)
+    np.testing.assert_allclose(total, total0 + want, rtol=1e-5)
+    assert "grounding_loss" not in m0
+    grads = jax.grad(lambda p: policy.loss(p, batch, key, cfg)[0])(params)
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(grads))
+
+
+def test_stage_cotrains_and_checks_its_inputs(data, tmp_path):
+    demos, scenes = data
+    cfg = policy.make_config("sim_small", "Ex0", aux_privileged=1.0, **TINY)
+    ds = DemoDataset(demos, tactile_format=None, privileged=True)
+    tcfg = TrainConfig(steps=2, batch_size=2, log_every=1, grounding_batch=2)
+    out = str(tmp_path / "run")
+    train_stage(out, cfg, tcfg, ds, sharding.make_mesh(1), progress=False,
+                grounding=GroundingSource(scenes, ds.tasks, cfg.image_size))
+    rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    assert any("grounding_loss" in r and np.isfinite(r["grounding_loss"]) for r in rows)
+    with pytest.raises(ValueError, match="needs a scenes source"):
+        train_stage(str(tmp_path / "b"), cfg, tcfg, ds, sharding.make_mesh(1), progress=False)
+    with pytest.raises(ValueError, match="32 px"):
+        GroundingSource(_fake_scenes(str(tmp_path / "s32"), image_size=32), ds.tasks, 16)
+
+
+def test_perception_rung_runs_and_reports_both_sets(data):
+    from envs_mjx.scenes import load_scenes
+    from train.perception import demo_frames, run
+    demos, scenes = data
+    cfg = policy.make_config("sim_small", "Ex0", aux_privileged=1.0, **TINY)
+    train = demo_frames(DemoDataset(demos, tactile_format=None, privileged=True))
+    assert train["images"].shape[0] == 6 * 10  # every valid frame of the 2 x 3 episodes
+    rows = run(cfg, train, {"heldout_start": load_scenes(scenes)}, steps=3, batch=4, eval_every=2, eval_frames=8,
+               progress=False)
+    assert [r["step"] for r in rows] == [0, 2, 3]
+    assert all(np.isfinite(r["heldout_start_object_mm"]) and np.isfinite(r["train_goal_mm"]) for r in rows)
+
+
+def test_scene_i_is_the_reset_of_its_key(monkeypatch):
+    """Chunking and the key scheme, on a stand-in env whose reset writes its key into the observation (the real
+    envs' reset and render are tested in test_envs_*; compiling one here would cost a minute of CI)."""
+    import types
+
+    import jax.numpy as jnp
+
+    import envs_mjx
+    import envs_mjx.tasks as tasks_lib
+    from envs_mjx.scenes import render_scenes
+
+    def reset(key):
+        k = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+        v = jax.random.uniform(key, (8,))
+        return types.SimpleNamespace(obs={"images": jnp.broadcast_to(v[0], (3, 4, 4, 3)),
+                                          "instruction": jnp.broadcast_to(k[-1].astype(jnp.int32), (16,)),
+                                          "privileged": v, "state": jnp.zeros(14)})
+    monkeypatch.setattr(envs_mjx, "make", lambda task, image_size: types.SimpleNamespace(reset=reset))
+    got = render_scenes("pick_place", 5, seed=5, image_size=4, chunk=2, progress=False)
+    assert got["images"].shape == (5, 3, 4, 4, 3) and got["images"].dtype == np.uint8
+    base = jax.random.fold_in(jax.random.PRNGKey(5), tasks_lib.task_id("pick_place"))
+    for i in range(5):
+        want = reset(jax.random.fold_in(base, i)).obs
+        np.testing.assert_allclose(got["privileged"][i], want["privileged"], rtol=1e-6)
+        np.testing.assert_array_equal(got["instruction"][i], want["instruction"])
+    with pytest.raises(ValueError, match="n=0"):
+        render_scenes("pick_place", 0, seed=5)

@@ -1,0 +1,41 @@
+"""Grounding co-training: batches of rendered scenes for the privileged probe, beside the demo batches.
+
+A slow stream trained only on a few hundred demos memorizes their layouts: the probe reads the object pose
+to ~1 cm on training scenes and not at all on new ones (docs/results.md, "perception rung"). Real VLAs
+start from a VLM pretrained on far more images than any robot dataset, and keep co-training on such data
+while they learn to act. The stand-in here: reset scenes (`envs_mjx.scenes`, one render each, ~100x cheaper
+than a demo) labelled with the simulator's target pose. Each training step adds `grounding_batch` of them;
+the loss adds `cfg.aux_privileged` times the probe's error on them (`atvla_jax.policy.loss`, the slow stream
+and probe only: no actions are asked of a scene).
+
+Batch layout (host, numpy): `batch["grounding"] = {"slow": {"images": uint8 [G, 3, H, W, 3],
+"instruction": int32 [G, L]}, "target": float32 [G, P]}`, the target normalized with the run's
+privileged stats.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from train.normalization import NormStats, normalize
+
+
+class GroundingSource:
+    """The scenes of `root` (python -m envs_mjx.scenes) for `tasks`, sampled uniformly."""
+
+    def __init__(self, root: str, tasks, image_size: int):
+        from envs_mjx.scenes import load_scenes
+        self.root = root
+        self.data = load_scenes(root, tasks)
+        got = self.data["images"].shape[2]
+        if got != image_size:
+            raise ValueError(f"scenes {root} are {got} px; the model reads {image_size} px (render them with "
+                             f"--image-size {image_size})")
+        self.num_scenes = int(self.data["privileged"].shape[0])
+
+    def sample(self, rng: np.random.Generator, n: int, stats: NormStats) -> dict:
+        if stats.privileged_mean is None:
+            raise ValueError("grounding co-training needs privileged normalization stats (a run with the probe)")
+        i = rng.integers(self.num_scenes, size=n)
+        return {"slow": {"images": self.data["images"][i], "instruction": self.data["instruction"][i].astype(np.int32)},
+                "target": normalize(self.data["privileged"][i], stats.privileged_mean,
+                                    stats.privileged_std).astype(np.float32)}
