@@ -54,16 +54,17 @@ def test_grounding_loss_is_the_probe_error_on_the_scenes(data):
     assert batch["grounding"]["slow"]["images"].dtype == np.float32  # converted like the demo images
     params = policy.init_params(jax.random.PRNGKey(0), cfg)
     key = jax.random.PRNGKey(1)
-    total, m = policy.loss(params, batch, key, cfg)
-    total0, m0 = policy.loss(params, plain, key, cfg)
+    loss = jax.jit(lambda p, b: policy.loss(p, b, key, cfg))  # jitted: the eager path re-checks every input
+    (total, m), grads = jax.jit(jax.value_and_grad(lambda p, b: policy.loss(p, b, key, cfg), has_aux=True))(params, batch)
+    total0, m0 = loss(params, plain)
     g = batch["grounding"]
     tokens, mask = policy.model.slow_tokens(params["slow"], g["slow"], cfg)
     want = policy.model.probe_loss(policy.model.privileged_probe(params["privileged_probe"], tokens, mask), g["target"])
     np.testing.assert_allclose(m["grounding_loss"], want, rtol=1e-5)
     np.testing.assert_allclose(total, total0 + want, rtol=1e-5)
     assert "grounding_loss" not in m0
-    grads = jax.grad(lambda p: policy.loss(p, batch, key, cfg)[0])(params)
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(grads))
+    assert np.abs(grads["privileged_probe"]["query"]).max() > 0
 
 
 def test_stage_cotrains_and_checks_its_inputs(data, tmp_path):
@@ -122,3 +123,20 @@ def test_scene_i_is_the_reset_of_its_key(monkeypatch):
         np.testing.assert_array_equal(got["instruction"][i], want["instruction"])
     with pytest.raises(ValueError, match="n=0"):
         render_scenes("pick_place", 0, seed=5)
+
+
+def test_merge_scenes_points_at_the_task_files(tmp_path):
+    from envs_mjx.scenes import is_scenes, load_scenes, merge_scenes
+    a = _fake_scenes(str(tmp_path / "a"), tasks=("stamp",), seed=1)
+    b = _fake_scenes(str(tmp_path / "b"), tasks=("pick_place",), seed=2)
+    merge_scenes([a, b], str(tmp_path / "m"))
+    assert is_scenes(str(tmp_path / "m")) and not is_scenes(write_synthetic_shards(str(tmp_path / "d"), episodes=1,
+                                                                                    horizon=4, image_size=16))
+    got = load_scenes(str(tmp_path / "m"), ["pick_place", "stamp"])
+    want = [load_scenes(b), load_scenes(a)]
+    for k in got:
+        np.testing.assert_array_equal(got[k], np.concatenate([w[k] for w in want]))
+    with pytest.raises(ValueError, match="more than one"):
+        merge_scenes([a, a], str(tmp_path / "m2"))
+    with pytest.raises(ValueError, match="lack tasks"):
+        load_scenes(a, ["open_drawer"])

@@ -392,10 +392,7 @@ def stage_eval(args, models: list[str] | None = None) -> list[dict]:
 
 
 def setup_jax(args) -> None:
-    """Process-wide JAX settings of the CLI (never at import): the simulator's XLA:CPU flag (envs_mjx sets it on
-    import, which must come before JAX starts its backends; every stage may touch the envs), the persistent
-    compilation cache."""
-    import envs_mjx  # noqa: F401
+    """Process-wide JAX settings of the CLI (never at import): the persistent compilation cache."""
     if args.compile_cache:
         import jax
         jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.compile_cache))
@@ -403,6 +400,7 @@ def setup_jax(args) -> None:
 
 
 def main(argv=None) -> int:
+    import envs_mjx  # noqa: F401  (its XLA:CPU flag must precede JAX's backends, which validating --devices starts)
     args = parse_args(argv)
     setup_jax(args)
     timer = Timer(args.run)  # RUN is made by the first stage that writes to it: a failing call leaves no empty one
