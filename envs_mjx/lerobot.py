@@ -23,7 +23,7 @@ Codecs (`--codec`): "lossless" (default; H.264 RGB at qp 0 via libx264rgb: frame
 player shows 4:4:4 RGB H.264), "h264" (libx264 yuv444p at qp 0: frames within 2 levels of 255, RGB <-> YUV
 rounding), "av1" (libsvtav1 yuv420p, LeRobot's own default: small files, lossy; chroma is halved, which on 32 px
 cameras is visible), "h264_420" (libx264 yuv420p, crf 18: what every player shows; lossy, chroma halved; the
-episode videos of `train.video` use it). Needs the `lerobot` extra: pyarrow (parquet) and av (PyAV, FFmpeg's codecs).
+episode videos of `envs_mjx.episode_video` use it). Needs the `lerobot` extra: pyarrow (parquet) and av (PyAV, FFmpeg's codecs).
 """
 from __future__ import annotations
 

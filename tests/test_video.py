@@ -53,3 +53,35 @@ def test_the_eval_cli_takes_video():
     shipped = ["eval", "--models", str(ROOT / "checkpoints" / "vanilla_sim_small")]
     assert parse_args([*shipped, "--video", "2"]).video == 2
     assert parse_args(shipped).video == 0
+
+
+def test_a_scripted_episode_has_no_gate_and_renders_to_a_file(tmp_path):
+    """The oracle's records (envs_mjx.rollout.record_frame: uint8 images, no gate) draw with the same frames;
+    the gate row reads n/a and the header has one look per stage count."""
+    from envs_mjx import episode_video
+    rec = records(T=12)
+    rec["images"] = np.round(rec["images"] * 255).astype(np.uint8)
+    del rec["gate_prob"], rec["gate_on"]
+    assert not episode_video.has_gate(rec)
+    frames = episode_video.episode_frames(rec, ["grasp", "place"], "pick_place - scripted")
+    cam_h = 32 * video.SCALE
+    assert frames.shape == (12, video.HEADER_HEIGHT + cam_h + video.CHART_HEIGHT, 3 * cam_h, 3)
+    top = frames[3, video.HEADER_HEIGHT:video.HEADER_HEIGHT + cam_h]
+    np.testing.assert_array_equal(top[::video.SCALE, ::video.SCALE], rec["images"][3].transpose(1, 0, 2, 3).reshape(32, 96, 3))
+    reached = np.array([True, False])
+    path = episode_video.write_episode(str(tmp_path), "pick_place", "scripted touch", 0, rec, reached, ["grasp", "place"])
+    assert path.rsplit("/", 1)[1].split(".")[0] == "pick_place_scripted_touch_ep0_failure"
+    assert (tmp_path / path.rsplit("/", 1)[1]).stat().st_size > 1000
+
+
+def test_demo_check_takes_video_and_envs_never_import_train():
+    import re
+
+    import pytest
+    from envs_mjx import demo_check
+    with pytest.raises(SystemExit) as err:  # checked before any rollout
+        demo_check.main(["--task", "stamp", "--video", "-1"])
+    assert err.value.code == 2
+    pattern = re.compile(r"^\s*(import|from)\s+(train|atvla_jax)\b", re.M)
+    hits = [p.name for p in (ROOT / "envs_mjx").rglob("*.py") if pattern.search(p.read_text())]
+    assert not hits, f"envs_mjx imports train or atvla_jax in {hits}"

@@ -20,7 +20,8 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                     progress: bool = True, video: int = 0) -> list[dict]:
     """Evaluate every checkpoint of `paths` on every task of `tasks`; print and write the table to `out`.
 
-    `video` N > 0: also write N episode videos per task and model to `out/videos` (train/video.py)."""
+    `video` N > 0: also write N episode videos per task and model to `out/videos` (train/video.py). The summary
+    figure (success per sub-stage with CIs, per model; train/eval_figure.py) goes to `out/summary.png`."""
     policies = [(p, load_policy(p)) for p in paths]
     evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({lp.cfg.variant})", "path": p,
               "variant": lp.cfg.variant, "config": lp.cfg.name, "train_steps": lp.meta["step"], "tasks": {}}
@@ -61,4 +62,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     js, md = write_results(out, evals, meta)
     print(markdown_table(evals))
     print(f"[eval] wrote {js} and {md}")
+    if any(e["tasks"] for e in evals):
+        from train.eval_figure import summary_figure
+        print(f"[eval] wrote {summary_figure(evals, os.path.join(out, 'summary.png'))}")
     return evals

@@ -9,20 +9,16 @@ a header names the active query and the sub-stages reached. MP4 (H.264 through P
 extra; yuv420p, which every player shows) or, without PyAV, an animated GIF (Pillow, which matplotlib brings).
 
 `record_episodes` runs the closed-loop rollout of `train.evaluate` with `record=True` (one more compile per
-task and model); `episode_frames` and `write_video` are pure numpy / matplotlib and need no JAX.
+task and model); `episode_frames` and `write_video` (numpy / matplotlib) live in `envs_mjx.episode_video`, which
+the scripted-oracle videos of `envs_mjx.demo_check --video K` draw with too.
 """
 from __future__ import annotations
 
-import os
-import re
-
 import numpy as np
 
-SCALE = 4  # camera upsampling (32 px -> 128 px)
-CHART_HEIGHT = 288
-HEADER_HEIGHT = 24
-CAMERAS = ("head", "left wrist", "right wrist")
-PAD_NAMES = ("left a", "left b", "right a", "right b")
+# the frame drawing is shared with the scripted-oracle videos (envs_mjx.demo_check --video)
+from envs_mjx.episode_video import (CAMERAS, CHART_HEIGHT, HEADER_HEIGHT, PAD_NAMES, SCALE,  # noqa: F401
+                                    episode_frames, write_episode, write_video)
 
 
 def record_episodes(env, lp, ecfg, task_index: int, episodes: int, keep: float = 1.0) -> tuple[np.ndarray, dict]:
@@ -41,126 +37,9 @@ def record_episodes(env, lp, ecfg, task_index: int, episodes: int, keep: float =
     return np.asarray(reached), {k: np.asarray(v) for k, v in records.items()}
 
 
-def _chart(rec: dict, stage_names, title: str):
-    """The whole-episode chart as an RGB array [CHART_HEIGHT, W, 3] and the pixel column of each step."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = np.arange(len(rec["contact"]))
-    width = SCALE * 32 * len(CAMERAS)
-    fig, axes = plt.subplots(3, 1, figsize=(width / 96, CHART_HEIGHT / 96), dpi=96, sharex=True,
-                             gridspec_kw={"height_ratios": [2, 1.4, 1]})
-    force_n = np.linalg.norm(rec["force6d"][..., :3], axis=-1)  # [T, 4] normal force per pad, N
-    for p in range(force_n.shape[1]):
-        axes[0].plot(t, force_n[:, p], lw=1, label=PAD_NAMES[p])
-    axes[0].set_ylabel("pad N", fontsize=7)
-    axes[0].legend(fontsize=5, ncol=4, loc="upper left", frameon=False)
-    axes[0].set_title(title, fontsize=7)
-    gate_on = rec["gate_on"].astype(bool)
-    axes[1].fill_between(t, 0, 1, where=gate_on, step="mid", color="tab:orange", alpha=0.25, lw=0,
-                         label="tactile query")
-    axes[1].step(t, rec["contact"], where="mid", color="k", lw=1, label="contact label")
-    axes[1].plot(t, rec["gate_prob"], color="tab:red", lw=1, label="gate p")
-    axes[1].set_ylim(-0.05, 1.05)
-    axes[1].legend(fontsize=5, ncol=3, loc="upper left", frameon=False)
-    n = len(stage_names)
-    axes[2].fill_between(t, 0, rec["stage"], step="mid", color="tab:green", alpha=0.5, lw=0)
-    axes[2].set_ylim(0, max(n, 1))
-    axes[2].set_yticks(np.arange(n) + 0.5, list(stage_names), fontsize=5)
-    axes[2].set_xlabel("control step (25 Hz)", fontsize=6)
-    for ax in axes:
-        ax.tick_params(labelsize=5)
-        ax.set_xlim(0, max(len(t) - 1, 1))
-    fig.subplots_adjust(left=0.12, right=0.98, top=0.93, bottom=0.12, hspace=0.15)
-    fig.canvas.draw()
-    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    # pixel columns of the steps (display coords have their origin bottom-left; x is what we need)
-    cols = axes[2].transData.transform(np.stack([t, np.zeros_like(t)], 1))[:, 0]
-    scale = image.shape[1] / fig.bbox.width
-    plt.close(fig)
-    return image, np.clip(np.round(cols * scale).astype(int), 0, image.shape[1] - 1)
-
-
-def _headers(stage_names, width: int) -> dict:
-    """{(tactile query?, stages reached): RGB strip [HEADER_HEIGHT, width, 3]} drawn once per episode."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out = {}
-    for query in (False, True):
-        for k in range(len(stage_names) + 1):
-            fig = plt.figure(figsize=(width / 96, HEADER_HEIGHT / 96), dpi=96)
-            done = ", ".join(stage_names[:k]) or "none"
-            fig.text(0.01, 0.5, f"query: {'TACTILE token' if query else 'state token'}   sub-stages {k}/"
-                     f"{len(stage_names)}: {done}", fontsize=7, va="center",
-                     color="tab:orange" if query else "k")
-            fig.canvas.draw()
-            out[query, k] = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-            plt.close(fig)
-    return out
-
-
-def episode_frames(rec: dict, stage_names, title: str = "") -> np.ndarray:
-    """One episode's records {images [T, 3, H, W, 3] in [0, 1], force6d [T, 4, 6], contact [T], gate_prob [T],
-    gate_on [T], stage [T]} -> video frames [T, HEADER + 32 SCALE + CHART, 3 * 32 SCALE, 3] uint8."""
-    images = np.clip(np.asarray(rec["images"]) * 255.0, 0, 255).astype(np.uint8)  # [T, 3, H, W, 3]
-    T, n_cam, h, w, _ = images.shape
-    cams = images.repeat(SCALE, 2).repeat(SCALE, 3)  # [T, 3, sH, sW, 3]
-    cams = cams.transpose(0, 2, 1, 3, 4).reshape(T, h * SCALE, n_cam * w * SCALE, 3)
-    width = cams.shape[2]
-    chart, cols = _chart(rec, stage_names, title)
-    chart = _fit(chart, CHART_HEIGHT, width)
-    headers = {k: _fit(v, HEADER_HEIGHT, width) for k, v in _headers(stage_names, width).items()}
-    frames = np.empty((T, HEADER_HEIGHT + cams.shape[1] + CHART_HEIGHT, width, 3), np.uint8)
-    for i in range(T):
-        frames[i, :HEADER_HEIGHT] = headers[bool(rec["gate_on"][i]), int(rec["stage"][i])]
-        frames[i, HEADER_HEIGHT:HEADER_HEIGHT + cams.shape[1]] = cams[i]
-        c = chart.copy()
-        c[:, max(cols[i] - 1, 0):cols[i] + 1] = (220, 30, 30)  # the cursor
-        frames[i, HEADER_HEIGHT + cams.shape[1]:] = c
-    return frames
-
-
-def _fit(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Crop or pad (white) an RGB array to [height, width, 3] (matplotlib may round a pixel either way)."""
-    out = np.full((height, width, 3), 255, np.uint8)
-    h, w = min(height, image.shape[0]), min(width, image.shape[1])
-    out[:h, :w] = image[:h, :w]
-    return out
-
-
-def write_video(path: str, frames: np.ndarray, fps: int = 25) -> str:
-    """`frames` [T, H, W, 3] uint8 -> `path` as MP4 (PyAV) or, without PyAV, `path` with .gif; returns the file."""
-    try:
-        import av  # noqa: F401
-    except ImportError:
-        av = None
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    if av is not None and path.endswith(".mp4"):
-        from envs_mjx.lerobot import write_video as write_mp4
-        write_mp4(path, frames, fps, codec="h264_420")
-        return path
-    from PIL import Image
-    gif = os.path.splitext(path)[0] + ".gif"
-    pictures = [Image.fromarray(f) for f in frames]
-    pictures[0].save(gif, save_all=True, append_images=pictures[1:], duration=int(1000 / fps), loop=0)
-    return gif
-
-
 def write_videos(env, lp, ecfg, task: str, task_index: int, label: str, episodes: int, out: str) -> list[str]:
     """Record `episodes` episodes of one model on one task and write one video each under `out`; returns the
     files (named <task>_<label>_ep<i>_<success|failure>.mp4)."""
     reached, records = record_episodes(env, lp, ecfg, task_index, episodes)
-    files = []
-    for i in range(episodes):
-        rec = {k: v[i] for k, v in records.items()}
-        ok = bool(reached[i].all())
-        title = f"{task} - {label} - episode {i} - {'success' if ok else 'failure'} ({int(reached[i].sum())}/" \
-                f"{reached.shape[1]} stages)"
-        frames = episode_frames(rec, list(env.stage_names), title)
-        safe = re.sub(r"[^A-Za-z0-9-]+", "_", label).strip("_")
-        files.append(write_video(os.path.join(out, f"{task}_{safe}_ep{i}_{'success' if ok else 'failure'}.mp4"),
-                                 frames))
-    return files
+    return [write_episode(out, task, label, i, {k: v[i] for k, v in records.items()}, reached[i], env.stage_names)
+            for i in range(episodes)]
