@@ -91,6 +91,7 @@ def test_a_failing_call_leaves_no_run_folder(tmp_path, demos):
 @pytest.mark.parametrize("argv, message", [
     (["--episodes", "0"], "--episodes 0: expected an integer >= 1"),  # used to be a range() error
     (["--chunk", "0"], "--chunk 0: expected an integer >= 1"),
+    (["--video", "-1"], "--video -1: expected an integer >= 0"),
 ])
 def test_demo_check_arguments_are_checked(capsys, argv, message):
     with pytest.raises(SystemExit):

@@ -74,14 +74,8 @@ def test_a_scripted_episode_has_no_gate_and_renders_to_a_file(tmp_path):
     assert (tmp_path / path.rsplit("/", 1)[1]).stat().st_size > 1000
 
 
-def test_demo_check_takes_video_and_envs_never_import_train():
+def test_the_drawing_is_in_envs_mjx_which_never_imports_train():
     import re
-
-    import pytest
-    from envs_mjx import demo_check
-    with pytest.raises(SystemExit) as err:  # checked before any rollout
-        demo_check.main(["--task", "stamp", "--video", "-1"])
-    assert err.value.code == 2
     pattern = re.compile(r"^\s*(import|from)\s+(train|atvla_jax)\b", re.M)
     hits = [p.name for p in (ROOT / "envs_mjx").rglob("*.py") if pattern.search(p.read_text())]
     assert not hits, f"envs_mjx imports train or atvla_jax in {hits}"
