@@ -19,6 +19,14 @@ import numpy as np
 from train.normalization import NormStats, normalize
 
 
+def sample_frames(frames: dict, rng: np.random.Generator, n: int, mean, std) -> dict:
+    """`n` frames drawn uniformly from a flat frame dict (images uint8 `[M, 3, H, W, 3]`, instruction `[M, L]`,
+    privileged `[M, P]`): `{"slow": {"images" (uint8), "instruction"}, "target"}`, the target normalized."""
+    i = rng.integers(frames["privileged"].shape[0], size=n)
+    return {"slow": {"images": frames["images"][i], "instruction": frames["instruction"][i].astype(np.int32)},
+            "target": normalize(frames["privileged"][i], mean, std).astype(np.float32)}
+
+
 class GroundingSource:
     """The scenes of `root` (python -m envs_mjx.scenes) for `tasks`, sampled uniformly."""
 
@@ -35,7 +43,4 @@ class GroundingSource:
     def sample(self, rng: np.random.Generator, n: int, stats: NormStats) -> dict:
         if stats.privileged_mean is None:
             raise ValueError("grounding co-training needs privileged normalization stats (a run with the probe)")
-        i = rng.integers(self.num_scenes, size=n)
-        return {"slow": {"images": self.data["images"][i], "instruction": self.data["instruction"][i].astype(np.int32)},
-                "target": normalize(self.data["privileged"][i], stats.privileged_mean,
-                                    stats.privileged_std).astype(np.float32)}
+        return sample_frames(self.data, rng, n, stats.privileged_mean, stats.privileged_std)

@@ -44,6 +44,15 @@ def _pos_mm(delta_norm: jax.Array, stats: NormStats) -> jax.Array:
     return 1000.0 * jnp.mean(jnp.linalg.norm(d, axis=-1))
 
 
+def probe_errors_mm(params, slow: dict, target: jax.Array, cfg, std) -> dict:
+    """The privileged probe's readout of the slow tokens of `slow` against the normalized `target` `[B, P]`, in mm
+    (`std`: the privileged stats' std): `object_mm` over the object's xyz, `goal_mm` over the goal's xy."""
+    tokens, mask = policy.model.slow_tokens(params["slow"], slow, cfg)
+    err = (policy.model.privileged_probe(params["privileged_probe"], tokens, mask) - target) * jnp.asarray(std)
+    return {"object_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, :3], axis=-1)),
+            "goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
+
+
 def _measure(params, batch, key, cfg, stats):
     slow, fast = batch["slow"], batch["fast"]
     swapped = {**slow, "images": jnp.roll(slow["images"], 1, axis=0)}
@@ -56,11 +65,8 @@ def _measure(params, batch, key, cfg, stats):
     target = batch["actions"]
     probe = {}
     if "privileged_probe" in params and "aux_privileged" in batch:  # how well the slow tokens locate the object
-        tokens, mask = policy.model.slow_tokens(params["slow"], slow, cfg)
-        err = (policy.model.privileged_probe(params["privileged_probe"], tokens, mask) - batch["aux_privileged"])
-        err = err * jnp.asarray(stats.privileged_std)  # world units (m; cos/sin for the yaw slots)
-        probe = {"probe_object_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, :3], axis=-1)),
-                 "probe_goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
+        errors = probe_errors_mm(params, slow, batch["aux_privileged"], cfg, stats.privileged_std)
+        probe = {f"probe_{k}": v for k, v in errors.items()}
     return {**probe,
         "image_mm": _pos_mm(own - sw, stats),
         "noise_mm": _pos_mm(own - re, stats),

@@ -332,11 +332,8 @@ def stage_pretrain(args, mesh) -> str:
 
 
 def max_seconds(args) -> float | None:
-    if args.max_minutes is None:
-        return None
-    if not args.max_minutes > 0:
-        raise SystemExit(f"--max-minutes {args.max_minutes}: expected a positive number of minutes")
-    return 60.0 * args.max_minutes
+    """--max-minutes in seconds (validate() has checked it is a positive number)."""
+    return None if args.max_minutes is None else 60.0 * args.max_minutes
 
 
 def finetune_config(args, init_cfg, variant: str):

@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from train import policy
+from train.grounding import sample_frames
+from train.image_sensitivity import probe_errors_mm
 from train.optimizer import AdamWConfig, adamw
 
 SUBTREES = ("slow", "privileged_probe")
@@ -44,23 +46,9 @@ def demo_frames(ds) -> dict:
 
 
 def frame_batch(frames: dict, rng: np.random.Generator, n: int, mean, std) -> dict:
-    """`n` random frames of a flat frame dict: images in [0, 1], instruction, normalized target."""
-    i = rng.integers(frames["privileged"].shape[0], size=n)
-    return {"images": frames["images"][i].astype(np.float32) / 255.0,
-            "instruction": frames["instruction"][i].astype(np.int32),
-            "target": ((frames["privileged"][i] - mean) / std).astype(np.float32)}
-
-
-def predict(params, batch, cfg):
-    tokens, mask = policy.model.slow_tokens(params["slow"], {"images": batch["images"],
-                                                             "instruction": batch["instruction"]}, cfg)
-    return policy.model.privileged_probe(params["privileged_probe"], tokens, mask)
-
-
-def errors_mm(params, batch, cfg, std) -> dict:
-    err = (predict(params, batch, cfg) - batch["target"]) * std
-    return {"object_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, :3], axis=-1)),
-            "goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
+    """`n` random frames of a flat frame dict (`train.grounding.sample_frames`), the images in [0, 1]."""
+    b = sample_frames(frames, rng, n, mean, std)
+    return {**b, "slow": {**b["slow"], "images": b["slow"]["images"].astype(np.float32) / 255.0}}
 
 
 def run(cfg, train_frames: dict, heldout: dict, *, steps: int, batch: int, lr: float = 1e-3, seed: int = 0,
@@ -77,12 +65,15 @@ def run(cfg, train_frames: dict, heldout: dict, *, steps: int, batch: int, lr: f
 
     @jax.jit
     def step_fn(params, opt_state, step, b):
-        loss, grads = jax.value_and_grad(
-            lambda p: policy.model.probe_loss(predict(p, b, cfg), b["target"]))(params)
+        def probe_loss(p):
+            tokens, mask = policy.model.slow_tokens(p["slow"], b["slow"], cfg)
+            return policy.model.probe_loss(policy.model.privileged_probe(p["privileged_probe"], tokens, mask),
+                                           b["target"])
+        loss, grads = jax.value_and_grad(probe_loss)(params)
         params, opt_state, _ = opt.update(step, grads, opt_state, params)
         return params, opt_state, loss
 
-    measure = jax.jit(lambda p, b: errors_mm(p, b, cfg, std))
+    measure = jax.jit(lambda p, b: probe_errors_mm(p, b["slow"], b["target"], cfg, std))
     fixed = {name: frame_batch(f, np.random.default_rng(12345), eval_frames, mean, std)
              for name, f in {"train": train_frames, **heldout}.items()}
     rows, t0, loss = [], time.perf_counter(), float("nan")
