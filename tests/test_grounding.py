@@ -140,3 +140,12 @@ def test_merge_scenes_points_at_the_task_files(tmp_path):
         merge_scenes([a, a], str(tmp_path / "m2"))
     with pytest.raises(ValueError, match="lack tasks"):
         load_scenes(a, ["open_drawer"])
+
+
+def test_scenes_default_to_half_the_batch_and_never_zero(data, tmp_path):
+    from train.main import _tcfg, parse_args
+    demos, scenes = data
+    for batch, want in ((8, 4), (1, 1)):
+        args = parse_args(["pretrain", "--run", str(tmp_path / "r"), "--demos", demos, "--tasks", "stamp",
+                           "--scenes", scenes, "--batch", str(batch)])
+        assert _tcfg(args, "pretrain", None).grounding_batch == want

@@ -284,7 +284,8 @@ def _tcfg(args, stage: str, steps: int | None):
     if stage == "pretrain" and not args.plain and args.ema is None:
         over.update(RECIPE_TRAIN)
     if stage == "pretrain" and args.scenes:
-        over["grounding_batch"] = args.grounding_batch or max(1, over.get("batch_size") or preset(args.config, stage).batch_size) // 2
+        batch = over.get("batch_size") or preset(args.config, stage).batch_size
+        over["grounding_batch"] = args.grounding_batch or max(1, batch // 2)
     if stage == "finetune" and args.train_slow:
         over["freeze_slow"] = False
     try:
