@@ -40,18 +40,5 @@ stamp pretrain
 python -m train.export --model "$RUN/pretrain" --out "$OUT_DIR/checkpoint" --demos "$RUN/demos" | tee -a "$OUT_DIR/pretrain.log"
 cp "$RUN/pretrain/metrics.jsonl" "$OUT_DIR/pretrain_metrics.jsonl"
 [ "${EVAL:-1}" = 0 ] && { stamp total; exit 0; }
-for t in $TASKS; do
-  timeout "${EVAL_T:-300}" python -m train.main eval --run "$RUN/eval_$t" --models "$RUN/pretrain" --eval-tasks "$t" \
-    --episodes "${EPISODES:-200}" --eval-batch "${EPISODES:-200}" --exec-steps "${EXEC:-4}" --no-progress \
-    > "$RUN/eval_$t.log" 2>&1 &
-done
-wait; stamp eval
-python - "$RUN" "$OUT_DIR" $TASKS <<'PY'
-import json, os, sys
-run, out, tasks = sys.argv[1], sys.argv[2], sys.argv[3:]
-evals = {t: json.load(open(f"{run}/eval_{t}/eval/eval.json")) for t in tasks if os.path.exists(f"{run}/eval_{t}/eval/eval.json")}
-json.dump(evals, open(f"{out}/eval_all.json", "w"), indent=1)
-for t, e in evals.items():
-    print(t, [(s["name"], round(s["rate"], 3), [round(c, 3) for c in s["ci95"]]) for s in e["evals"][0]["tasks"][t]["none"]["stages"]])
-PY
+GPU_SETUP_DONE=1 MODEL="$RUN/pretrain" OUT="$OUT_DIR" RUN="$RUN" TASKS="$TASKS" bash scripts/gpu_eval.sh
 stamp total
