@@ -6,7 +6,12 @@ stream (the VLM stand-in): which object the instruction names and where it is, a
 (`obs["privileged"]`). Scene i of a task uses the key fold_in(fold_in(PRNGKey(seed), task_id), i), as
 `envs_mjx.generate` does for demo i, so pick a seed the demos and evals do not use.
 
+`--along trajectory` takes each scene at a random control step of the scripted episode from that reset instead
+(uniform in [0, horizon)): arms moved, objects carried, as in the demos' own frames, at the cost of a whole episode
+of physics per scene (a demo's cost, but one frame kept).
+
     python -m envs_mjx.scenes --task NAME|all --scenes N --seed S --out DIR [--chunk 256] [--image-size 32]
+                              [--along reset|trajectory] [--horizon 200]
 
 Writes DIR/<task>.npz: images uint8 [N, 3, H, W, 3], instruction int32 [N, 16], privileged float32 [N, 8],
 state float32 [N, 14]; DIR/manifest.json names the tasks, counts, seed and image size.
@@ -23,25 +28,40 @@ import numpy as np
 FIELDS = ("images", "instruction", "privileged", "state")
 
 
+ALONG = ("reset", "trajectory")
+
+
 def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int = 256,
-                  progress: bool = True) -> dict:
-  """The reset observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time."""
+                  progress: bool = True, along: str = "reset", horizon: int = 200) -> dict:
+  """The observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time: at reset, or
+  (`along="trajectory"`) at a random step in [0, horizon) of the scripted episode from that reset."""
   import jax
   from tqdm import tqdm
 
   import envs_mjx
   import envs_mjx.tasks as tasks_lib
-  from envs_mjx.rollout import to_uint8
+  from envs_mjx.rollout import episode, to_uint8
 
-  if n < 1 or chunk < 1:
-    raise ValueError(f"render_scenes: n={n} and chunk={chunk} must be >= 1")
+  if n < 1 or chunk < 1 or horizon < 1:
+    raise ValueError(f"render_scenes: n={n}, chunk={chunk} and horizon={horizon} must be >= 1")
+  if along not in ALONG:
+    raise ValueError(f"render_scenes: along={along!r}: expected one of {ALONG}")
   env = envs_mjx.make(task, image_size=image_size)
   base = jax.random.fold_in(jax.random.PRNGKey(seed), tasks_lib.task_id(task))
 
-  @jax.jit
-  def reset(ids):
-    obs = jax.vmap(lambda i: env.reset(jax.random.fold_in(base, i)).obs)(ids)
+  def fields(obs):
     return {**{k: obs[k] for k in FIELDS if k != "images"}, "images": to_uint8(obs["images"])}
+
+  def scene(i):
+    key = jax.random.fold_in(base, i)
+    if along == "reset":
+      return fields(env.reset(key).obs)
+    # the reset key is demo i's; the time comes from a key of its own, so the layout matches the reset scene
+    t = jax.random.randint(jax.random.fold_in(key, 1), (), 0, horizon)
+    _, frames = episode(env, key, record=lambda state, action: fields(state.obs), horizon=horizon)  # [T, ...]
+    return jax.tree.map(lambda x: x[t], frames)
+
+  reset = jax.jit(jax.vmap(scene))
 
   parts = {k: [] for k in FIELDS}
   for start in tqdm(range(0, n, chunk), desc=f"scenes {task}", unit="chunk", disable=not progress):
@@ -53,11 +73,14 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
 
 
 def write_scenes(tasks, n: int, seed: int, out: str, image_size: int = 32, chunk: int = 256,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, along: str = "reset", horizon: int = 200) -> dict:
   os.makedirs(out, exist_ok=True)
-  manifest = {"tasks": list(tasks), "scenes": n, "seed": seed, "image_size": image_size, "files": {}}
+  manifest = {"tasks": list(tasks), "scenes": n, "seed": seed, "image_size": image_size, "along": along,
+              "files": {}}
+  if along == "trajectory":
+    manifest["horizon"] = horizon
   for task in tasks:
-    arrays = render_scenes(task, n, seed, image_size, chunk, progress)
+    arrays = render_scenes(task, n, seed, image_size, chunk, progress, along, horizon)
     bad = ~np.isfinite(arrays["privileged"]).all(1) | ~np.isfinite(arrays["state"]).all(1)
     if bad.any():
       raise ValueError(f"{task}: scenes {np.flatnonzero(bad)[:10].tolist()} have non-finite reset values")
@@ -123,15 +146,20 @@ def main(argv=None) -> int:
   p.add_argument("--out", required=True)
   p.add_argument("--chunk", type=int, default=256)
   p.add_argument("--image-size", type=int, default=32)
+  p.add_argument("--along", choices=ALONG, default="reset",
+                 help="reset: the first frame; trajectory: a random step of the scripted episode")
+  p.add_argument("--horizon", type=int, default=200, help="--along trajectory: steps the scene time is drawn from")
   a = p.parse_args(argv)
   tasks = envs_mjx.tasks() if a.task == "all" else [a.task]
   if a.task != "all" and a.task not in envs_mjx.tasks():
     p.error(f"--task {a.task!r}: choose 'all' or one of {', '.join(envs_mjx.tasks())}")
-  for name, v in (("--scenes", a.scenes), ("--chunk", a.chunk), ("--image-size", a.image_size)):
+  for name, v in (("--scenes", a.scenes), ("--chunk", a.chunk), ("--image-size", a.image_size),
+                  ("--horizon", a.horizon)):
     if v < 1:
       p.error(f"{name} {v}: expected >= 1")
-  write_scenes(tasks, a.scenes, a.seed, a.out, a.image_size, min(a.chunk, a.scenes))
-  print(f"wrote {a.scenes} scenes per task of {', '.join(tasks)} to {a.out}")
+  write_scenes(tasks, a.scenes, a.seed, a.out, a.image_size, min(a.chunk, a.scenes), along=a.along,
+               horizon=a.horizon)
+  print(f"wrote {a.scenes} scenes per task ({a.along}) of {', '.join(tasks)} to {a.out}")
   return 0
 
 

@@ -125,6 +125,48 @@ def test_scene_i_is_the_reset_of_its_key(monkeypatch):
         render_scenes("pick_place", 0, seed=5)
 
 
+def test_trajectory_scenes_are_the_scripted_episode_at_a_random_step(monkeypatch):
+    """`along="trajectory"`: scene i is the frame of the scripted episode from reset i at the step drawn from its
+    own key, on a stand-in env whose observation counts the steps (the real rollout is tested in test_envs_*)."""
+    import types
+    import typing
+
+    import jax.numpy as jnp
+
+    import envs_mjx
+    import envs_mjx.tasks as tasks_lib
+    from envs_mjx.scenes import render_scenes
+
+    def obs(step, layout):
+        return {"images": jnp.broadcast_to(layout, (3, 4, 4, 3)), "instruction": jnp.zeros(16, jnp.int32),
+                "privileged": jnp.stack([step, layout] + [jnp.float32(0)] * 6), "state": jnp.zeros(14),
+                "tactile": {"force6d": jnp.zeros((2, 6))}}
+
+    class State(typing.NamedTuple):
+        obs: dict
+
+    def reset(key):
+        return State(obs(jnp.float32(0), jax.random.uniform(key)))
+
+    def step(state, action):
+        p = state.obs["privileged"]
+        return State(obs(p[0] + 1, p[1]))
+
+    ctl = types.SimpleNamespace(init=lambda s: jnp.zeros(()), act=lambda c, s, touch: (jnp.zeros(14), c))
+    env = types.SimpleNamespace(reset=reset, step=step, controller=ctl, horizon=50)
+    monkeypatch.setattr(envs_mjx, "make", lambda task, image_size: env)
+    got = render_scenes("stamp", 6, seed=3, image_size=4, chunk=4, progress=False, along="trajectory", horizon=20)
+    base = jax.random.fold_in(jax.random.PRNGKey(3), tasks_lib.task_id("stamp"))
+    times = got["privileged"][:, 0]
+    for i in range(6):
+        key = jax.random.fold_in(base, i)
+        assert times[i] == int(jax.random.randint(jax.random.fold_in(key, 1), (), 0, 20))
+        np.testing.assert_allclose(got["privileged"][i, 1], reset(key).obs["privileged"][1], rtol=1e-6)
+    assert len(set(times.tolist())) > 1 and times.max() < 20
+    with pytest.raises(ValueError, match="along="):
+        render_scenes("stamp", 2, seed=3, along="middle")
+
+
 def test_merge_scenes_points_at_the_task_files(tmp_path):
     from envs_mjx.scenes import is_scenes, load_scenes, merge_scenes
     a = _fake_scenes(str(tmp_path / "a"), tasks=("stamp",), seed=1)
