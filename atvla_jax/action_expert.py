@@ -10,10 +10,8 @@ import jax
 import jax.numpy as jnp
 
 from atvla_jax.attention import head_major
-from atvla_jax.config import Config
-from atvla_jax.dit_block import N_MODULATIONS, dit_block, init_dit_block
-from atvla_jax.fused_attention import key_bias, pad_keys, padded_length
-from atvla_jax.fused_dense import pow2_block
+from atvla_jax.config import COMPUTE, Compute, Config
+from atvla_jax.dit_block import N_MODULATIONS, dense_ops, dit_block, init_dit_block
 from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
 from atvla_jax.slow_cache import SlowCache
 
@@ -40,21 +38,23 @@ def time_conditioning(params: dict, t: jax.Array, cfg: Config) -> tuple[jax.Arra
     return dense(params["time_modulation"], emb), dense(params["final_modulation"], emb)
 
 
-def expert_attention(cfg: Config, return_weights: bool = False) -> str:
-    """The attention implementation the expert runs: the config's, but "einsum" when weights are read."""
-    return "einsum" if return_weights else cfg.attention_impl
+def expert_attention(compute: Compute, return_weights: bool = False) -> str:
+    """The attention the expert runs: `compute.expert_attention`, but "einsum" when weights are read."""
+    return "einsum" if return_weights else compute.expert_attention
 
 
-def layer_caches(cache: SlowCache, cfg: Config, return_weights: bool = False) -> list[tuple[jax.Array, jax.Array]]:
+def layer_caches(cache: SlowCache, compute: Compute = COMPUTE,
+                 return_weights: bool = False) -> list[tuple[jax.Array, jax.Array]]:
     """Split the cache into per-layer (keys, values) laid out for the attention `action_expert` will run
-    (`expert_attention`): "einsum" head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the fused
-    kernels token-major `[B, T, Hkv, Dh]` ("pallas": T padded, `fused_attention.padded_length`).
+    (`expert_attention`): "einsum" head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the others
+    token-major `[B, T, Hkv, Dh]` ("pallas": T padded, `kernels.attention.padded_length`).
 
     Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache.
     """
     n = cache.keys.shape[0]
-    impl = expert_attention(cfg, return_weights)
+    impl = expert_attention(compute, return_weights)
     if impl == "pallas":  # token-major, T padded to the kernel's key blocks (masked by `key_bias`)
+        from atvla_jax.kernels.attention import pad_keys, padded_length
         t = padded_length(cache.keys.shape[2])
         return [(pad_keys(cache.keys[i], t), pad_keys(cache.values[i], t)) for i in range(n)]
     if impl != "einsum":
@@ -62,13 +62,13 @@ def layer_caches(cache: SlowCache, cfg: Config, return_weights: bool = False) ->
     return [head_major(cache.keys[i], cache.values[i]) for i in range(n)]
 
 
-def pad_tokens(x: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array | None]:
-    """For the Pallas kernels (`expert_kernels` or `attention_impl` "pallas") pad the tokens `[B, 1+H, D]`
-    with zeros to a power of 2 (Triton's blocks) and return the self-attention key mask `[B, S]` that hides
-    the pads; else `(x, None)`. Masked keys get exactly zero weight, so the real tokens' outputs are those
-    of the unpadded sequence."""
-    if "pallas" not in (cfg.expert_kernels, cfg.attention_impl):
+def pad_tokens(x: jax.Array, compute: Compute) -> tuple[jax.Array, jax.Array | None]:
+    """For the Pallas kernels (`compute.uses_pallas`) pad the tokens `[B, 1+H, D]` with zeros to a power of 2
+    (Triton's blocks) and return the self-attention key mask `[B, S]` that hides the pads; else `(x, None)`.
+    Masked keys get exactly zero weight, so the real tokens' outputs are those of the unpadded sequence."""
+    if not compute.uses_pallas:
         return x, None
+    from atvla_jax.kernels.dense import pow2_block
     b, s, _ = x.shape
     padded = pow2_block(s)
     mask = jnp.broadcast_to(jnp.arange(padded) < s, (b, padded))
@@ -76,26 +76,29 @@ def pad_tokens(x: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array | None]:
 
 
 def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.Array, final_mod: jax.Array,
-                  layers_kv: list, mask: jax.Array, cfg: Config, *, return_weights: bool = False):
+                  layers_kv: list, mask: jax.Array, cfg: Config, *, compute: Compute = COMPUTE,
+                  return_weights: bool = False):
     """Predict the flow velocity.
 
     cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
-    `[B or 1, 2, D]`, layers_kv per layer from `layer_caches(cache, cfg, return_weights)`,
+    `[B or 1, 2, D]`, layers_kv per layer from `layer_caches(cache, compute, return_weights)`,
     mask `[B, T]`.
     Returns v `[B, H, A]` f32 (and cross-attention weights `[L, B, Hq, 1+H, T]` if `return_weights`).
     """
-    dtype = jnp.dtype(cfg.dtype)
+    dtype = jnp.dtype(compute.dtype)
     x = jnp.concatenate([cond.astype(dtype)[:, None, :], dense(params["action_in"], x_t.astype(dtype))], axis=1)
     x = x + params["position"].astype(dtype)  # [B, 1+H, D]
-    x, self_mask = pad_tokens(x, cfg)
+    x, self_mask = pad_tokens(x, compute)
     block_mod = block_mod.astype(dtype)
-    impl = expert_attention(cfg, return_weights)
+    impl = expert_attention(compute, return_weights)
     if impl == "pallas":  # masks as the kernel's additive key biases, once per step (not per layer)
+        from atvla_jax.kernels.attention import key_bias, padded_length
         mask, self_mask = key_bias(mask, padded_length(mask.shape[1])), key_bias(self_mask)
+    ops = dense_ops(compute)
     weights = []
     for block, (keys, values) in zip(params["blocks"], layers_kv):
         with jax.named_scope("dit_block"):
-            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, return_weights=True, impl=impl,
+            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, ops=ops, attention=impl,
                              self_mask=self_mask)
         weights.append(w)
     shift, scale = final_mod[:, 0].astype(dtype), final_mod[:, 1].astype(dtype)

@@ -1,4 +1,4 @@
-"""Adaptive cross-attention (paper Sec. 3.2): the query switch, and cross-attention to the SlowCache.
+"""Adaptive cross-attention (paper Sec. 3.2): the query switch, and attention to the SlowCache.
 
 The slow tokens (image + text) are keys and values; the action expert's condition token is the query
 token. With the gate inactive it is the state token z_S, exactly as in the vanilla VLA; with the gate
@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.attention import attend, attend_tokens, init_attention, project_out, project_q
+from atvla_jax.attention import attend, attend_tokens, init_attention
 from atvla_jax.config import Config
 
 
@@ -29,22 +29,11 @@ def init_cross_attention(key, cfg: Config) -> dict:
                           with_kv=False)
 
 
-def cross_attention(params: dict, x: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array,
-                    impl: str = "einsum"):
-    """Expert tokens `x [B, S, D]` attend to one layer's cache (mask `[B, T]`), laid out by
-    `action_expert.layer_caches`: for "einsum" head-major keys_t `[B, Hkv, Dh, T]` and values
-    `[B, Hkv, T, Dh]`; for the fused kernels ("xla" | "cudnn") token-major `[B, T, Hkv, Dh]` both.
-
-    Returns `([B, S, D], weights [B, Hq, S, T])`; weights are None for the fused kernels.
-    """
-    out, weights = attend_cache(project_q(params, x), keys, values, mask, impl)
-    return project_out(params, out), weights
-
-
 def attend_cache(q: jax.Array, keys: jax.Array, values: jax.Array, mask: jax.Array, impl: str):
-    """Queries `q [B, S, Hq, Dh]` against one layer's cache laid out for `impl` (see `cross_attention`;
-    for "pallas" the keys are padded and `mask` is the key bias, `fused_attention.key_bias`)
-    -> (`[B, S, Hq * Dh]`, weights `[B, Hq, S, T]` or None for the fused kernels)."""
+    """Queries `q [B, S, Hq, Dh]` against one layer's cache, laid out by `action_expert.layer_caches` for the
+    attention `impl` runs: "einsum" head-major keys_t `[B, Hkv, Dh, T]` and values `[B, Hkv, T, Dh]`, the others
+    token-major `[B, T, Hkv, Dh]` both ("pallas": T padded, and `mask` is the key bias `kernels.attention.key_bias`)
+    -> (`[B, S, Hq * Dh]`, weights `[B, Hq, S, T]`; None but for "einsum")."""
     if impl == "einsum":  # the cache is already head-major, and only this path returns weights
         return attend(q, keys.astype(q.dtype), values.astype(q.dtype), mask)
     return attend_tokens(q, keys, values, mask, impl), None

@@ -8,7 +8,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.fused_attention import fused_attention
 from atvla_jax.layers import init_dense, normal
 
 NEG_INF = -1e30
@@ -43,8 +42,9 @@ def attend(q: jax.Array, k_t: jax.Array, v: jax.Array, mask: jax.Array | None = 
     return out.transpose(0, 3, 1, 2, 4).reshape(b, s, hq * dh), weights.reshape(b, hq, s, -1)
 
 
-def attend_fused(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, implementation: str):
-    """`attend` as one `jax.nn.dot_product_attention` call (cuDNN's fused kernel with "cudnn"); no weights.
+def attend_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, implementation: str):
+    """`attend` as one `jax.nn.dot_product_attention` call (implementation "xla", or "cudnn": cuDNN's fused
+    kernel); no weights.
 
     q `[B, S, Hq, Dh]`, k and v token-major `[B, T, Hkv, Dh]`, mask `[B, T]` or None -> `[B, S, Hq * Dh]`.
     """
@@ -59,11 +59,6 @@ def attend_fused(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | Non
 def head_major(k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Keys and values `[B, T, Hkv, Dh]` -> (`k_t [B, Hkv, Dh, T]`, `v [B, Hkv, T, Dh]`), as `attend` reads them."""
     return k.transpose(0, 2, 3, 1), v.transpose(0, 2, 1, 3)
-
-
-def project_q(params: dict, x: jax.Array) -> jax.Array:
-    """Cross-attention query `[B, S, M] -> [B, S, Hq, Dh]`."""
-    return jnp.einsum("bsm,mhd->bshd", x, params["q"]["w"].astype(x.dtype))
 
 
 def project_qkv(params: dict, x: jax.Array, kv_heads: int):
@@ -86,14 +81,15 @@ def project_out(params: dict, o: jax.Array) -> jax.Array:
 def attend_tokens(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, impl: str) -> jax.Array:
     """q `[B, S, Hq, Dh]`, token-major k and v `[B, T, Hkv, Dh]`, mask `[B, T]` or None -> `[B, S, Hq * Dh]`.
 
-    impl: "einsum" (`attend`), a `jax.nn.dot_product_attention` implementation ("xla" | "cudnn"), or
-    "pallas" (`fused_attention`; `mask` is then its additive key bias, `fused_attention.key_bias`).
+    impl (`config.EXPERT_ATTENTIONS`): "einsum" (`attend`), "dot_product" or "cudnn" (`attend_dot_product`), or
+    "pallas" (`kernels.attention`; `mask` is then its additive key bias, `kernels.attention.key_bias`).
     """
     if impl == "einsum":
         return attend(q, *head_major(k, v), mask)[0]
     if impl == "pallas":
-        return fused_attention(q, k, v, mask)
-    return attend_fused(q, k, v, mask, impl)
+        from atvla_jax.kernels.attention import pallas_attention  # a serving kernel: imported when selected
+        return pallas_attention(q, k, v, mask)
+    return attend_dot_product(q, k, v, mask, "xla" if impl == "dot_product" else impl)
 
 
 def self_attention(params: dict, x: jax.Array, kv_heads: int, mask: jax.Array | None = None,

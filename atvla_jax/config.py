@@ -1,9 +1,14 @@
-"""Model configs: frozen dataclasses, static under jit; variants come from `dataclasses.replace`.
+"""What the model is (`Config`) and how it is computed (`Compute`): frozen dataclasses, static under jit.
+
+`Config` is what a checkpoint must match: shapes, the variant, the training objective. `Compute` is how the
+same model runs: dtype, the Euler loop's form, the action expert's attention and dense kernels. Any `Compute`
+runs any checkpoint, and a run resumed with other compute options is the same run.
 
 `get(name, **overrides)` returns `sim_small`, `sim` or `go1`. The ablation variant (paper Table 3) is the
 single field `variant`; what it means (tactile format, how touch enters, dual-stream training) is read
 from `VARIANTS` through the properties `tactile_format`, `tactile_mode`, `uses_gate` and `dual_stream`,
-so `dataclasses.replace(cfg, variant="Ex5")` is always consistent.
+so `dataclasses.replace(cfg, variant="Ex5")` is always consistent. Variants of either record come from
+`dataclasses.replace`.
 """
 from __future__ import annotations
 
@@ -12,9 +17,15 @@ import math
 import numbers
 from typing import NamedTuple
 
-TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
-ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "pallas")
-EXPERT_KERNELS = ("xla", "pallas")
+TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")  # the one list (train and the tests read it from here)
+DTYPES = ("float32", "bfloat16")
+# The action expert's attention: "einsum" (ours, `attention.attend`; the only one that returns weights),
+# "dot_product" (one `jax.nn.dot_product_attention` call, XLA's implementation), "cudnn" (the same call on
+# cuDNN's fused kernel; GPU) or "pallas" (`kernels.attention`: one Pallas kernel, online softmax; serving).
+EXPERT_ATTENTIONS = ("einsum", "dot_product", "cudnn", "pallas")
+# The action expert's dense sub-layers: "jnp" (jnp ops, compiled by XLA) or "pallas" (`kernels.dense`:
+# LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only).
+EXPERT_DENSES = ("jnp", "pallas")
 VISION_STEMS = ("linear", "conv")
 GRIP_DIMS = (6, 13)  # the grip entries of the 14-D state (per arm: x, y, z, rx, ry, rz, grip)
 PROPRIO = {"full": None, "grip": GRIP_DIMS, "none": ()}  # state dims the state encoder reads (None = all)
@@ -24,7 +35,8 @@ class Variant(NamedTuple):
     """One row of the paper's Table 3."""
 
     tactile_mode: str  # "none": state token is always the query (vanilla VLA); "direct": tactile token
-    # always the query; "gated": the tactile gate switches the query per sample
+    # always the query; "gated": the tactile gate switches the query per sample; "vtla" / "rdp": a tactile
+    # baseline of Table 1 (`BASELINES`), computed by its own module in atvla_jax.baselines
     tactile_format: str  # which `obs["tactile"][...]` the model reads (ignored for "none")
     dual_stream: bool  # train with fast inputs k > 0 frames after the slow inputs
 
@@ -40,10 +52,18 @@ VARIANTS = {
     "Ex7": Variant("gated", "vt_image", True),
 }
 
+# The paper's two tactile baselines (Table 1), not rows of Table 3: their own modules (atvla_jax.baselines) on the
+# same config fields; the row says which touch they read and whether they train dual-stream.
+BASELINES = {
+    "VTLA": Variant("vtla", "vt_image", False),  # visuo-tactile images as extra tokens of the slow stream
+    "RDP": Variant("rdp", "marker2d", True),  # PCA'd markers condition a fast decoder on the slow latent
+}
+ROWS = {**VARIANTS, **BASELINES}
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Config:
-    """Everything that fixes shapes and compute of the AT-VLA policy."""
+    """What the AT-VLA policy is: everything a checkpoint's weights and training depend on (`Compute`: how it runs)."""
 
     name: str = "custom"
     variant: str = "Ex3"
@@ -109,23 +129,16 @@ class Config:
     time_beta_a: float = 1.5
     time_beta_b: float = 1.0
     gate_loss_weight: float = 0.01  # lambda_1
-    # numerics / compute layout
-    dtype: str = "float32"  # compute dtype ("float32" | "bfloat16"); softmax, norms and the gate stay f32
+    # initialisation
     adaln_zero: bool = True  # zero-init the adaLN gates (DiT adaLN-Zero); tests turn it off for random nets
     cross_gate_open: bool = False  # init the cross-attention gate of every DiT block at 1 instead of 0: the
     # slow tokens (images, language) enter the expert only through that branch, so a zero gate gives the whole
     # slow stream zero gradient at init (PixArt-alpha leaves its cross-attention ungated for this reason)
-    unroll_steps: bool = False  # unroll the Euler loop into straight-line code instead of one fori_loop
-    attention_impl: str = "einsum"  # the action expert's attention: "einsum" (ours, `attention.attend`; the
-    # only one that can return weights), jax.nn.dot_product_attention with implementation "xla" | "cudnn", or
-    # "pallas" (`fused_attention`: one kernel per attention, online softmax; serving)
-    expert_kernels: str = "xla"  # the expert's dense sub-layers: "xla" (jnp ops) or "pallas" (`fused_dense`:
-    # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only)
 
     def __post_init__(self):
         _check_field_types(self)
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant={self.variant!r}: expected one of {sorted(VARIANTS)}")
+        if self.variant not in ROWS:
+            raise ValueError(f"variant={self.variant!r}: expected one of {sorted(ROWS)}")
         if self.image_norm not in ("pm1", "standard"):
             raise ValueError(f"image_norm={self.image_norm!r}: expected 'pm1' or 'standard'")
         if self.vision_stem not in VISION_STEMS:
@@ -146,14 +159,8 @@ class Config:
                                 (self.expert_heads, self.expert_kv_heads, "expert")):
             if heads % kv:
                 raise ValueError(f"{what}_heads={heads} is not a multiple of {what}_kv_heads={kv}")
-        if self.dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"dtype={self.dtype!r}: expected 'float32' or 'bfloat16'")
         if self.train_switch not in ("label", "gate"):
             raise ValueError(f"train_switch={self.train_switch!r}: expected 'label' or 'gate'")
-        if self.attention_impl not in ATTENTION_IMPLS:
-            raise ValueError(f"attention_impl={self.attention_impl!r}: expected one of {ATTENTION_IMPLS}")
-        if self.expert_kernels not in EXPERT_KERNELS:
-            raise ValueError(f"expert_kernels={self.expert_kernels!r}: expected one of {EXPERT_KERNELS}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps={self.flow_steps} must be >= 1")
         if self.time_embed_dim % 2:
@@ -167,15 +174,20 @@ class Config:
     # --- what the variant means (paper Table 3) ---
     @property
     def tactile_mode(self) -> str:
-        return VARIANTS[self.variant].tactile_mode
+        return ROWS[self.variant].tactile_mode
 
     @property
     def tactile_format(self) -> str:
-        return VARIANTS[self.variant].tactile_format
+        return ROWS[self.variant].tactile_format
 
     @property
     def uses_touch(self) -> bool:
         return self.tactile_mode != "none"
+
+    @property
+    def is_baseline(self) -> bool:
+        """Whether the variant is one of Table 1's tactile baselines (`BASELINES`), not AT-VLA."""
+        return self.variant in BASELINES
 
     @property
     def uses_gate(self) -> bool:
@@ -184,7 +196,7 @@ class Config:
     @property
     def dual_stream(self) -> bool:
         """Whether training samples the fast inputs k > 0 frames after the slow ones (train's job)."""
-        return VARIANTS[self.variant].dual_stream
+        return ROWS[self.variant].dual_stream
 
     @property
     def reads_privileged(self) -> bool:
@@ -205,13 +217,58 @@ class Config:
         """T of the SlowCache for a full-length instruction."""
         return self.n_image_tokens + self.max_text_tokens
 
-    def tactile_shape(self) -> tuple[int, ...]:
-        """Per-sample shape of `obs["tactile"][self.tactile_format]`."""
+    def tactile_shape(self, fmt: str | None = None) -> tuple[int, ...]:
+        """Per-sample shape of `obs["tactile"][fmt]` (default: the variant's `tactile_format`)."""
         return {
             "force6d": (self.n_pads, 6),
             "marker2d": (self.n_pads, self.n_markers, 2),
             "vt_image": (self.n_pads, self.vt_image_size, self.vt_image_size, 3),
-        }[self.tactile_format]
+        }[fmt or self.tactile_format]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Compute:
+    """How the policy is computed: options no weight depends on, so any set runs (and resumes) any checkpoint."""
+
+    dtype: str = "float32"  # compute dtype; softmax, norms, the gate and the sampled actions stay f32
+    unroll_steps: bool = False  # the Euler loop as straight-line code instead of one fori_loop
+    expert_attention: str = "einsum"  # the action expert's attention: one of EXPERT_ATTENTIONS
+    expert_dense: str = "jnp"  # the action expert's dense sub-layers: one of EXPERT_DENSES
+
+    def __post_init__(self):
+        _check_field_types(self)
+        for name, allowed in (("dtype", DTYPES), ("expert_attention", EXPERT_ATTENTIONS),
+                              ("expert_dense", EXPERT_DENSES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {allowed}")
+
+    @property
+    def uses_pallas(self) -> bool:
+        """Whether a Pallas kernel runs (the expert's tokens are then padded to Triton's blocks)."""
+        return "pallas" in (self.expert_attention, self.expert_dense)
+
+
+# Compute options as the model config held them before `Compute` existed (checkpoints and serve_bench flags of
+# then): old field -> (Compute field, old value -> new value). "xla" named two different things.
+LEGACY_COMPUTE = {
+    "dtype": ("dtype", {}),
+    "unroll_steps": ("unroll_steps", {}),
+    "attention_impl": ("expert_attention", {"xla": "dot_product"}),
+    "expert_kernels": ("expert_dense", {"xla": "jnp"}),
+}
+
+
+def legacy_compute_value(old_field: str, value):
+    """`value` of a pre-`Compute` option (`attention_impl="xla"`) as the `Compute` field's (`"dot_product"`)."""
+    return LEGACY_COMPUTE[old_field][1].get(value, value)
+
+
+def split_legacy(fields: dict) -> tuple[dict, Compute]:
+    """A model config as a dict, possibly from before `Compute` (the compute options among the model's fields)
+    -> (the model's fields, the `Compute` those options name; the default where there are none)."""
+    model = {k: v for k, v in fields.items() if k not in LEGACY_COMPUTE}
+    compute = {LEGACY_COMPUTE[k][0]: legacy_compute_value(k, v) for k, v in fields.items() if k in LEGACY_COMPUTE}
+    return model, Compute(**compute)
 
 
 # Ranges of the numeric fields (every other int field is a size: >= 1). Checked on every construction, so a
@@ -221,7 +278,7 @@ _POSITIVE_FLOATS = ("vit_mlp_ratio", "mlp_ratio", "expert_mlp_ratio", "time_beta
 _NONNEGATIVE_FLOATS = ("aux_privileged", "gate_loss_weight")
 
 
-def _check_field_types(cfg: Config) -> None:
+def _check_field_types(cfg: Config | Compute) -> None:
     """Type and range of every int / float / bool field, naming the field, the value and what is allowed."""
     for f in dataclasses.fields(cfg):
         value, kind = getattr(cfg, f.name), str(f.type)
@@ -238,6 +295,8 @@ def _check_field_types(cfg: Config) -> None:
             if not ok or value < low or (value == low and f.name in _POSITIVE_FLOATS):
                 raise ValueError(f"{f.name}={value!r}: expected {allowed}")
 
+
+COMPUTE = Compute()  # the default: f32, one fori_loop, einsum attention, jnp dense layers
 
 CONFIGS = {
     # trains on 2 CPU cores in minutes; fast stream sized for <= 10 ms at batch 1 on 2 CPU cores
@@ -265,4 +324,8 @@ def get(name: str, **overrides) -> Config:
     """The named config (`sim_small`, `sim`, `go1`), with field overrides (e.g. `variant="Ex5"`)."""
     if name not in CONFIGS:
         raise ValueError(f"config {name!r}: expected one of {sorted(CONFIGS)}")
+    computed = sorted(set(overrides) & (set(LEGACY_COMPUTE) | {f.name for f in dataclasses.fields(Compute)}))
+    if computed:
+        raise ValueError(f"{computed}: how the model is computed, not what it is: pass config.Compute(...) "
+                         "to the policy's functions instead")
     return dataclasses.replace(CONFIGS[name], **overrides)

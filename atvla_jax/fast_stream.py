@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from atvla_jax.action_expert import action_expert, layer_caches, time_conditioning
 from atvla_jax.adaptive_cross_attention import select_query_token
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.flow_matching import euler_sample, time_grid
 from atvla_jax.input_faults import fast_faults, finish_actions, zero_nonfinite
 from atvla_jax.slow_cache import SlowCache
@@ -19,15 +19,16 @@ from atvla_jax.tactile_encoder import tactile_encoder
 from atvla_jax.tactile_gate import gate_active, tactile_gate
 
 
-def fast_tokens(params: dict, obs_fast: dict, cfg: Config):
+def fast_tokens(params: dict, obs_fast: dict, cfg: Config, *, compute: Compute = COMPUTE):
     """State token, tactile token (or None) and contact logit (or None), each `[B, D]` / `[B]`."""
     with jax.named_scope("state_encoder"):
-        state_token = state_encoder(params["state_encoder"], obs_fast["state"], cfg, obs_fast.get("privileged"))
+        state_token = state_encoder(params["state_encoder"], obs_fast["state"], cfg, obs_fast.get("privileged"),
+                                    compute=compute)
     if not cfg.uses_touch:
         return state_token, None, None
     with jax.named_scope("tactile_encoder"):  # a non-finite reading reads as zero touch (input_faults.TACTILE)
         touch = zero_nonfinite(obs_fast["tactile"][cfg.tactile_format])
-        tactile_token = tactile_encoder(params["tactile_encoder"], touch, cfg)
+        tactile_token = tactile_encoder(params["tactile_encoder"], touch, cfg, compute=compute)
     logit = None
     if cfg.uses_gate:
         with jax.named_scope("tactile_gate"):
@@ -52,28 +53,29 @@ def query_switch(state_token, tactile_token, logit, cfg: Config, active=None):
     return select_query_token(state_token, tactile_token, active, cfg), prob
 
 
-def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.Array, cfg: Config) -> jax.Array:
+def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.Array, cfg: Config, *,
+                   compute: Compute = COMPUTE) -> jax.Array:
     """Euler-integrate the expert's flow from `noise [B, H, A]` given the condition token `cond [B, D]`."""
     block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)  # [N, 9, D], [N, 2, D]
-    layers_kv = layer_caches(cache, cfg)
+    layers_kv = layer_caches(cache, compute)
 
     def velocity(x, i):
         return action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], layers_kv,
-                             cache.mask, cfg)
+                             cache.mask, cfg, compute=compute)
 
-    return euler_sample(velocity, noise, cfg)
+    return euler_sample(velocity, noise, cfg, compute=compute)
 
 
-def fast_stream(params: dict, cache: SlowCache, obs_fast: dict, key, cfg: Config):
+def fast_stream(params: dict, cache: SlowCache, obs_fast: dict, key, cfg: Config, *, compute: Compute = COMPUTE):
     """`{"state": [B, 14], "tactile": {fmt: [B, P, ...]}}` + SlowCache -> (actions `[B, H, 14]`, gate_prob `[B]`,
     fault codes `[B]` int32 of the slow and fast inputs: `input_faults`, whose table says what a faulty sample gets)."""
     code = fast_faults(obs_fast, cfg)
     if cache.faults is not None:
         code = code | cache.faults
-    state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg)
+    state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg, compute=compute)
     cond, prob = query_switch(state_token, tactile_token, logit, cfg)
     noise = jax.random.normal(key, (state_token.shape[0], cfg.chunk, cfg.action_dim), jnp.float32)
     with jax.named_scope("flow_sampler"):
-        actions = sample_actions(params, cond, cache, noise, cfg)
+        actions = sample_actions(params, cond, cache, noise, cfg, compute=compute)
     actions, code = finish_actions(actions, code)
     return actions, prob, code

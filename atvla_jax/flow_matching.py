@@ -8,7 +8,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 
 
 def sample_time(key, batch: int, cfg: Config) -> jax.Array:
@@ -41,15 +41,17 @@ def time_grid(cfg: Config) -> jax.Array:
     return 1.0 - jnp.arange(cfg.flow_steps, dtype=jnp.float32) / cfg.flow_steps
 
 
-def euler_sample(velocity: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, cfg: Config) -> jax.Array:
-    """Integrate dx/dt = v from t = 1 to 0: `velocity(x [B, H, A], step i) -> [B, H, A]`, noise `[B, H, A]`."""
+def euler_sample(velocity: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, cfg: Config, *,
+                 compute: Compute = COMPUTE) -> jax.Array:
+    """Integrate dx/dt = v from t = 1 to 0: `velocity(x [B, H, A], step i) -> [B, H, A]`, noise `[B, H, A]`
+    (`compute.unroll_steps`: as straight-line code)."""
     dt = -1.0 / cfg.flow_steps
 
     def step(i, x):
         with jax.named_scope("euler_step"):
             return x + dt * velocity(x, i)
 
-    if cfg.unroll_steps:
+    if compute.unroll_steps:
         x = noise
         for i in range(cfg.flow_steps):
             x = step(i, x)

@@ -1,23 +1,24 @@
-"""The AT-VLA policy: init, the two separately jitted streams, the fused 1:1 path, the training loss,
-and the action expert's cross-attention maps (paper Fig. 3).
+"""The AT-VLA policy: init, the two separately jitted streams, both in one program (the 1:1 path), the
+training loss, and the action expert's cross-attention maps (paper Fig. 3).
 
     params = policy.init(key, cfg)
     cache = policy.slow_stream(params, obs_slow, cfg)                  # jitted on its own
     actions, gate_prob = policy.fast_stream(params, cache, obs_fast, key, cfg)   # jitted on its own
-    actions, gate_prob = policy.policy_apply(params, obs, key, cfg)    # fused; same actions
+    actions, gate_prob = policy.policy_apply(params, obs, key, cfg)    # one program; same actions
     total, metrics = policy.loss(params, batch, key, cfg)              # pure; train jits its step
+
+Each takes `compute=config.Compute(...)` (dtype, the Euler loop's form, the expert's kernels; default
+`config.COMPUTE`): how the same model runs, which no params or checkpoint depend on.
 """
 from __future__ import annotations
-
-import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 
 from atvla_jax import input_faults, observations
+from atvla_jax.action_loss import action_loss
 from atvla_jax.action_expert import action_expert, init_action_expert, layer_caches, time_conditioning
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.fast_stream import fast_stream as _fast_stream
 from atvla_jax.fast_stream import fast_tokens, query_switch
 from atvla_jax.flow_matching import flow_matching_loss, interpolate, sample_time, time_grid  # noqa: F401 (sample_time is public)
@@ -72,36 +73,30 @@ def param_counts(params: dict) -> dict:
 
 # ---- the two streams, each jitted on its own -------------------------------------------------------
 
-def _slow_impl(params, obs_slow, cfg):
+def _slow_impl(params, obs_slow, cfg, compute):
     observations.check_params(params, cfg, observations.SLOW_PARTS)
     observations.check_slow(obs_slow, cfg)
-    return _slow_stream(params, obs_slow, cfg)
+    return _slow_stream(params, obs_slow, cfg, compute=compute)
 
 
-def _fast_impl(params, cache, obs_fast, key, cfg):
+def _fast_impl(params, cache, obs_fast, key, cfg, compute):
     observations.check_params(params, cfg, observations.fast_parts(cfg))
     b = observations.check_fast(obs_fast, cfg)
     observations.check_cache(cache, cfg, b)
-    return _fast_stream(params, cache, obs_fast, key, cfg)
+    return _fast_stream(params, cache, obs_fast, key, cfg, compute=compute)
 
 
-def _fused_impl(params, obs_slow, obs_fast, key, cfg):
+def _apply_impl(params, obs_slow, obs_fast, key, cfg, compute):
     observations.check_params(params, cfg, observations.SLOW_PARTS + observations.fast_parts(cfg))
     b = observations.check_slow(obs_slow, cfg)
     observations.check_fast(obs_fast, cfg, batch=b)
-    return _fast_stream(params, _slow_stream(params, obs_slow, cfg), obs_fast, key, cfg)
+    cache = _slow_stream(params, obs_slow, cfg, compute=compute)
+    return _fast_stream(params, cache, obs_fast, key, cfg, compute=compute)
 
 
-slow_stream_jit = jax.jit(_slow_impl, static_argnames="cfg")
-fast_stream_jit = jax.jit(_fast_impl, static_argnames="cfg")
-policy_apply_jit = jax.jit(_fused_impl, static_argnames="cfg")
-
-
-@functools.lru_cache(maxsize=64)
-def slow_config(cfg: Config) -> Config:
-    """`cfg` with the fields the slow stream ignores set to defaults: every variant shares one compiled slow stream."""
-    return dataclasses.replace(cfg, variant="Ex0", flow_steps=1, unroll_steps=False, keep_state_in_contact=False,
-                               train_switch="label")
+slow_stream_jit = jax.jit(_slow_impl, static_argnames=("cfg", "compute"))
+fast_stream_jit = jax.jit(_fast_impl, static_argnames=("cfg", "compute"))
+policy_apply_jit = jax.jit(_apply_impl, static_argnames=("cfg", "compute"))
 
 
 # Bad values (NaN pixels, token ids past the vocabulary, NaN touch, ...): the jitted programs flag them per sample
@@ -116,36 +111,38 @@ def _checked(outputs, code, return_faults: bool, inputs: dict, rules: list):
     return outputs
 
 
-def slow_stream(params: dict, obs: dict, cfg: Config) -> SlowCache:
+def slow_stream(params: dict, obs: dict, cfg: Config, *, compute: Compute = COMPUTE) -> SlowCache:
     """`{"images": [B, 3, H, W, 3], "instruction": [B, L]}` -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`, and
     `faults [B]`). Concrete inputs with bad values raise `ObservationError`."""
     obs_slow = observations.select_slow(obs)
-    cache = slow_stream_jit(params, obs_slow, cfg=slow_config(cfg))
+    cache = slow_stream_jit(params, obs_slow, cfg=cfg, compute=compute)
     if not input_faults.is_traced(cache.faults):
         input_faults.raise_if_faulty(cache.faults, obs_slow, input_faults.slow_rules(cfg))
     return cache
 
 
-def fast_stream(params: dict, cache: SlowCache, obs: dict, key, cfg: Config, *, return_faults: bool = False):
+def fast_stream(params: dict, cache: SlowCache, obs: dict, key, cfg: Config, *, compute: Compute = COMPUTE,
+                return_faults: bool = False):
     """`{"state": [B, 14], "tactile": {fmt: ...}}` + cache -> (actions `[B, H, 14]`, gate_prob `[B]`), plus the fault
     codes `[B]` with `return_faults` (then nothing raises); otherwise concrete inputs with bad values raise."""
     obs_fast = observations.select_fast(obs, cfg)
-    *outputs, code = fast_stream_jit(params, cache, obs_fast, key, cfg=cfg)
+    *outputs, code = fast_stream_jit(params, cache, obs_fast, key, cfg=cfg, compute=compute)
     return _checked(tuple(outputs), code, return_faults, obs_fast, input_faults.fast_rules(cfg))
 
 
-def policy_apply(params: dict, obs: dict, key, cfg: Config, *, return_faults: bool = False):
-    """Fused 1:1 path: one dict with slow and fast fields -> (actions `[B, H, 14]`, gate_prob `[B]`) (+ fault codes
-    `[B]` with `return_faults`; otherwise concrete inputs with bad values raise)."""
+def policy_apply(params: dict, obs: dict, key, cfg: Config, *, compute: Compute = COMPUTE,
+                 return_faults: bool = False):
+    """The 1:1 path, both streams in one program: one dict with slow and fast fields -> (actions `[B, H, 14]`,
+    gate_prob `[B]`) (+ fault codes `[B]` with `return_faults`; otherwise concrete inputs with bad values raise)."""
     obs_slow, obs_fast = observations.select_slow(obs), observations.select_fast(obs, cfg)
-    *outputs, code = policy_apply_jit(params, obs_slow, obs_fast, key, cfg=cfg)
+    *outputs, code = policy_apply_jit(params, obs_slow, obs_fast, key, cfg=cfg, compute=compute)
     return _checked(tuple(outputs), code, return_faults, {**obs_slow, **obs_fast},
                     input_faults.slow_rules(cfg) + input_faults.fast_rules(cfg))
 
 
 # ---- training loss ------------------------------------------------------------------------------------
 
-def loss(params: dict, batch: dict, key, cfg: Config):
+def loss(params: dict, batch: dict, key, cfg: Config, *, compute: Compute = COMPUTE):
     """L = L_a + lambda_1 * L_g (+ cfg.aux_privileged * the privileged probe's loss) on a batch (docs/interfaces.md): slow inputs at frame t, fast inputs,
     target chunk, mask and contact label at frame t + k (the dual-stream offset is in the data).
 
@@ -157,30 +154,20 @@ def loss(params: dict, batch: dict, key, cfg: Config):
     batch = observations.select_batch(batch, cfg)
     observations.check_params(params, cfg, observations.SLOW_PARTS + observations.fast_parts(cfg) + (
         ("privileged_probe",) if cfg.aux_privileged else ()))
-    b = observations.check_batch(batch, cfg)
+    observations.check_batch(batch, cfg)
     code = input_faults.batch_faults(batch, cfg)
     if not input_faults.is_traced(code):
         input_faults.raise_if_faulty(code, batch, input_faults.batch_rules(cfg), root="batch")
-    k_time, k_noise = jax.random.split(key)
-    tokens, token_mask = slow_tokens(params["slow"], batch["slow"], cfg)
+    tokens, token_mask = slow_tokens(params["slow"], batch["slow"], cfg, compute=compute)
     cache = cache_projection(params["cache_projection"], tokens, token_mask)
-    state_token, tactile_token, logit = fast_tokens(params, batch["fast"], cfg)
+    state_token, tactile_token, logit = fast_tokens(params, batch["fast"], cfg, compute=compute)
     contact = batch["contact"].astype(jnp.float32)
     active = None
     if cfg.uses_gate:
         active = contact > 0.5 if cfg.train_switch == "label" else gate_active(logit, cfg)
     cond, _ = query_switch(state_token, tactile_token, logit, cfg, active=active)
-
-    actions = batch["actions"].astype(jnp.float32)
-    mask = batch["action_mask"].astype(jnp.float32)
-    # a masked slot never enters the loss, but its value does enter x_t: keep a NaN there out of the arithmetic
-    actions = jnp.where(jnp.isfinite(actions) | (mask[..., None] > 0), actions, 0.0)
-    t = sample_time(k_time, b, cfg)
-    noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
-    x_t, u = interpolate(actions, noise, t)
-    block_mod, final_mod = time_conditioning(params["expert"], t, cfg)  # [B, 9, D], [B, 2, D]
-    v = action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, cfg), cache.mask, cfg)
-    l_a = flow_matching_loss(v, u, mask)
+    l_a = action_loss(params["expert"], cond, cache, batch["actions"], batch["action_mask"], key, cfg,
+                      compute=compute)
     metrics = {"action_loss": l_a}
     total = l_a
     if cfg.uses_gate:
@@ -194,7 +181,7 @@ def loss(params: dict, batch: dict, key, cfg: Config):
         metrics["probe_loss"] = l_p
         if "grounding" in batch:  # co-training: the probe on rendered scenes (train/grounding.py), slow stream only
             g = batch["grounding"]
-            g_tokens, g_mask = slow_tokens(params["slow"], g["slow"], cfg)
+            g_tokens, g_mask = slow_tokens(params["slow"], g["slow"], cfg, compute=compute)
             l_s = probe_loss(privileged_probe(params["privileged_probe"], g_tokens, g_mask), g["target"])
             total = total + cfg.aux_privileged * l_s
             metrics["grounding_loss"] = l_s
@@ -205,37 +192,46 @@ def loss(params: dict, batch: dict, key, cfg: Config):
 
 # ---- attention maps (paper Fig. 3) ------------------------------------------------------------------
 
-def _maps_impl(params, obs_slow, obs_fast, key, cfg):
+def _maps_impl(params, obs_slow, obs_fast, key, cfg, query=None, compute=COMPUTE):
     observations.check_params(params, cfg, observations.SLOW_PARTS + observations.fast_parts(cfg))
     b = observations.check_slow(obs_slow, cfg)
     observations.check_fast(obs_fast, cfg, batch=b)
-    cache = _slow_stream(params, obs_slow, cfg)
-    state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg)
-    cond, prob = query_switch(state_token, tactile_token, logit, cfg)
+    cache = _slow_stream(params, obs_slow, cfg, compute=compute)
+    state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg, compute=compute)
+    active = None if query is None else jnp.full((b,), query == "tactile")
+    cond, prob = query_switch(state_token, tactile_token, logit, cfg, active=active)
     block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)
     noise = jax.random.normal(key, (b, cfg.chunk, cfg.action_dim), jnp.float32)
-    layers_kv = layer_caches(cache, cfg, return_weights=True)
+    layers_kv = layer_caches(cache, compute, return_weights=True)
 
     def step(x, i):
         v, w = action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], layers_kv,
-                             cache.mask, cfg, return_weights=True)
+                             cache.mask, cfg, compute=compute, return_weights=True)
         return x - v / cfg.flow_steps, w
 
     actions, weights = jax.lax.scan(step, noise, jnp.arange(cfg.flow_steps))
     return {"weights": weights.mean(0), "mask": cache.mask, "actions": actions, "gate_prob": prob}
 
 
-cross_attention_maps_jit = jax.jit(_maps_impl, static_argnames="cfg")
+cross_attention_maps_jit = jax.jit(_maps_impl, static_argnames=("cfg", "query", "compute"))
 
 
-def cross_attention_maps(params: dict, obs: dict, key, cfg: Config) -> dict:
+def cross_attention_maps(params: dict, obs: dict, key, cfg: Config, query: str | None = None, *,
+                         compute: Compute = COMPUTE) -> dict:
     """The action expert's cross-attention over the slow tokens, averaged over the Euler steps.
 
     Returns {"weights": [L, B, Hq, 1+H, T] (query 0 is the condition token), "mask": [B, T],
-    "actions": [B, H, 14], "gate_prob": [B]}; T = image tokens (camera-major, row-major patches) + text.
+    "actions": [B, H, 14], "gate_prob": [B]}; T = image tokens (camera-major, row-major patches) + text. The
+    attention is "einsum" whatever `compute` says (only it returns weights).
+    `query`: None = the condition token the gate picks (as at inference); "state" / "tactile" force a gated
+    variant's condition token to z_S / z_T on every sample (Fig. 3's two queries on the same frames).
     """
+    if query not in (None, "state", "tactile"):
+        raise ValueError(f"query={query!r}: expected None, 'state' or 'tactile'")
+    if query is not None and not cfg.uses_gate:
+        raise ValueError(f"query={query!r} forces the gate of a gated variant; {cfg.variant} is {cfg.tactile_mode}")
     return cross_attention_maps_jit(params, observations.select_slow(obs), observations.select_fast(obs, cfg), key,
-                                    cfg=cfg)
+                                    cfg=cfg, query=query, compute=compute)
 
 
 def image_attention(weights: jax.Array, cfg: Config, query: int | None = 0) -> jax.Array:

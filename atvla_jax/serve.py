@@ -1,7 +1,11 @@
 """Serve a policy over websockets: a slow endpoint fills a SlowCache on the server, a fast endpoint reads it.
 
-    python -m atvla_jax.serve --checkpoint checkpoints/vanilla_sim_small --port 8000
-    python -m atvla_jax.serve --bench [--checkpoint DIR] [--iters 300] [--json docs/data/serve/bench_cpu.json]
+    runtime = serve.Runtime(params, cfg)                 # the model's own units; train.serve.load(DIR): a checkpoint's
+    with serve.PolicyServer(runtime, port=0) as server:  # then `atvla_jax.client.PolicyClient("127.0.0.1", server.port)`
+        ...
+
+The command line (a checkpoint from disk, in robot units) is `python -m train.serve`: reading a checkpoint is
+train's, and this module needs nothing but the model.
 
 Protocol (`atvla_jax.client` is the client): on connect the server sends its metadata (config, variant,
 tactile format, shapes, units, the slow:fast schedule); then each request is one msgpack map with an
@@ -15,8 +19,8 @@ Errors come back as {"error": {"kind", "message"}}: "bad_request" (not msgpack, 
 dtype, unknown endpoint, non-finite values, batch != the cache's), "no_cache" (a fast call before any slow
 call) and "internal"; the connection stays open and the server keeps serving.
 
-Units: a checkpoint served from disk takes the raw robot state (normalized on the server with the
-checkpoint's stats) and returns absolute env targets (`train.action_space.decode`), as the closed-loop eval
+Units: a checkpoint served from disk (`train.serve.load`) takes the raw robot state (normalized on the server with
+the checkpoint's stats) and returns absolute env targets (`train.action_space.decode`), as the closed-loop eval
 does; a `Runtime` built from bare params speaks the model's normalized units. Both programs are jitted and
 warmed up at batch 1 at start-up; another batch size compiles on its first call.
 
@@ -24,20 +28,17 @@ The socket IO runs on an asyncio loop in a background thread and, by default, ea
 loop (batch-1 latency first: on this 2-core host every thread hand-off costs ~0.1-0.5 ms); with
 `compute_thread=True` (`--compute-thread`) requests run on one worker thread instead, so a long compile (a new
 batch size) never stalls pings or `stop()`. `stop()` (or SIGINT / SIGTERM under the CLI, or `max_seconds`)
-closes every connection and returns once the port is free.
+closes every connection and returns once the port is free. `compute`: the `config.Compute` both programs run
+with (default f32, jnp ops).
 """
 from __future__ import annotations
 
-import argparse
 import asyncio
 import concurrent.futures
 import dataclasses
-import json
 import logging
 import os
 import platform
-import signal
-import sys
 import threading
 import time
 from typing import Callable, NamedTuple
@@ -47,11 +48,9 @@ import numpy as np
 
 from atvla_jax import observations, policy
 from atvla_jax.client import MAX_MESSAGE_BYTES, WireError, pack, unpack
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 
 log = logging.getLogger("atvla_jax.serve")
-SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints",
-                       "vanilla_sim_small")
 
 
 class RequestError(ValueError):
@@ -109,20 +108,21 @@ class Runtime:
     `params`, `cfg`: the model; `units`: see `Units` (default: the model's normalized units); `tokenize`:
     text -> token ids [L] (None: the slow endpoint takes token ids only); `info`: extra metadata; `slow_ratio`:
     the fast calls per slow call the metadata advises while the gate is active, for dual-stream variants
-    (`load` passes the closed-loop eval's, `train.evaluate.EvalConfig.slow_ratio`).
+    (`train.serve.load` passes the closed-loop eval's, `train.evaluate.EvalConfig.slow_ratio`); `compute`: how both
+    programs run.
     """
 
     def __init__(self, params: dict, cfg: Config, *, units: Units = NORMALIZED,
                  tokenize: Callable[[str], np.ndarray] | None = None, info: dict | None = None, warmup: bool = True,
-                 slow_ratio: int = 3):
-        self.params, self.cfg, self.units, self.tokenize = params, cfg, units, tokenize
+                 slow_ratio: int = 3, compute: Compute = COMPUTE):
+        self.params, self.cfg, self.units, self.tokenize, self.compute = params, cfg, units, tokenize, compute
         self.info = dict(info or {})
         self._slow_ratio = slow_ratio
 
         def fast_program(params, cache, inputs, seed, count):
             key = jax.random.fold_in(jax.random.PRNGKey(seed), count)
             raw_state = inputs["state"]
-            actions, gate_prob = policy.fast_stream(params, cache, units.prepare(inputs), key, cfg)
+            actions, gate_prob = policy.fast_stream(params, cache, units.prepare(inputs), key, cfg, compute=compute)
             return units.decode(actions, raw_state), gate_prob
 
         self._fast = jax.jit(fast_program)
@@ -150,7 +150,7 @@ class Runtime:
     def slow(self, session: Session, request: dict) -> dict:
         t0 = time.perf_counter()
         obs = self.slow_inputs(request)
-        cache = jax.block_until_ready(policy.slow_stream(self.params, obs, self.cfg))  # the reply means "ready"
+        cache = jax.block_until_ready(policy.slow_stream(self.params, obs, self.cfg, compute=self.compute))  # "ready"
         mask = np.asarray(cache.mask)
         session.cache, session.batch = cache, obs["images"].shape[0]
         return {"batch": session.batch, "tokens": mask[0] if session.batch == 1 else mask,
@@ -267,34 +267,6 @@ class Runtime:
         self.fast(session, request)
         out["fast"] = time.perf_counter() - t0
         return out
-
-
-def load(checkpoint: str, weights: str = "auto", warmup: bool = True) -> Runtime:
-    """A `Runtime` of a checkpoint folder (a stage, an export such as checkpoints/vanilla_sim_small):
-    the checkpoint's normalization stats and tokenizer; robot units in and out (see the module doc)."""
-    # Loading reads train's checkpoint format and envs_mjx's tokenizer; the serving core needs neither.
-    from envs_mjx import language
-    from train.action_space import decode
-    from train.evaluate import EvalConfig
-    from train.normalization import normalize
-    from train.trainer import load_policy
-
-    lp = load_policy(checkpoint, weights)
-    stats, cfg = lp.stats, lp.cfg
-
-    def prepare(inputs):
-        out = {**inputs, "state": normalize(inputs["state"], stats.state_mean, stats.state_std)}
-        if cfg.privileged_dim:
-            out["privileged"] = normalize(inputs["privileged"], stats.privileged_mean, stats.privileged_std)
-        return out
-
-    tok = lp.meta["extra"].get("tokenizer")
-    tokenizer = language.Tokenizer.from_dict(tok) if tok else None
-    info = {"checkpoint": os.path.normpath(checkpoint), "step": lp.meta["step"], "weights": lp.weights,
-            "tasks": lp.meta["extra"].get("tasks", [])}
-    return Runtime(lp.params, cfg, units=Units("env", prepare, lambda a, s: decode(a, s, stats)),
-                   tokenize=tokenizer.encode if tokenizer else None, info=info, warmup=warmup,
-                   slow_ratio=EvalConfig().slow_ratio)
 
 
 class PolicyServer:
@@ -488,7 +460,8 @@ def bench(runtime: Runtime, iters: int = 300, warmup: int = 20, compute_thread: 
             "iters": iters, "batch": 1, "compute_thread": compute_thread}
 
 
-def _print_bench(result: dict) -> None:
+def print_bench(result: dict) -> None:
+    """The bench's figures as a table."""
     print(f"{'batch-1 latency (ms)':28s} {'p50':>8s} {'p90':>8s} {'p99':>8s} {'min':>8s}")
     for name, f in result["latency"].items():
         print(f"{name:28s} {f['p50_ms']:8.3f} {f['p90_ms']:8.3f} {f['p99_ms']:8.3f} {f['min_ms']:8.3f}")
@@ -497,54 +470,6 @@ def _print_bench(result: dict) -> None:
           f"{o['p50_difference_ms']:.3f} ms, bare echo p50 {o['echo_p50_ms']:.3f} ms (target <= {o['target_ms']} ms)")
 
 
-# ---- CLI ----------------------------------------------------------------------------------------------
-
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m atvla_jax.serve", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", default=None, help=f"checkpoint or stage folder (--bench default: {SHIPPED})")
-    p.add_argument("--weights", default="auto", choices=("auto", "ema", "params"))
-    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s)")
-    p.add_argument("--port", type=int, default=8000, help="0 = any free port (printed)")
-    p.add_argument("--max-seconds", type=float, default=None, help="stop by itself after this long")
-    p.add_argument("--compute-thread", action="store_true",
-                   help="compute on a worker thread (a long compile never stalls the socket loop; ~0.1-0.5 ms more "
-                        "per call on 2 cores) instead of on the event loop")
-    p.add_argument("--bench", action="store_true", help="measure the transport overhead on localhost and exit")
-    p.add_argument("--iters", type=int, default=300, help="bench: timed fast calls")
-    p.add_argument("--json", default="docs/data/serve/bench_cpu.json", help="bench: where to write the figures")
-    return p.parse_args(argv)
-
-
-def main(argv=None) -> int:
-    a = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="[serve] %(message)s")
-    if not a.checkpoint and not a.bench:
-        print("error: --checkpoint DIR is required (or --bench)", file=sys.stderr)
-        return 2
-    runtime = load(a.checkpoint or SHIPPED, a.weights)
-    m = runtime.metadata
-    print(f"[serve] {m['config']} {m['variant']} from {m.get('checkpoint')} (step {m.get('step')}); compiled in "
-          + ", ".join(f"{k} {v:.1f} s" for k, v in runtime.compile_seconds.items()), flush=True)
-    if a.bench:
-        result = bench(runtime, iters=a.iters, compute_thread=a.compute_thread)
-        _print_bench(result)
-        if a.json:
-            os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
-            with open(a.json, "w") as f:
-                json.dump(result, f, indent=1)
-            print(f"[serve] wrote {a.json}")
-        return 0
-    server = PolicyServer(runtime, a.host, a.port, max_seconds=a.max_seconds, compute_thread=a.compute_thread).start()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: server.request_stop())
-    print(f"[serve] listening on ws://{a.host}:{server.port}", flush=True)
-    while not server.wait(0.5):  # short waits: the signal handlers run in this thread
-        pass
-    server.stop()
-    print(f"[serve] stopped after {server.requests} requests", flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the command line reads checkpoints, which is train's: it moved there, same flags
+    raise SystemExit("the server's command line is `python -m train.serve` (same flags); atvla_jax.serve is the "
+                     "library it runs")

@@ -11,7 +11,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.layers import dense, init_dense, init_mlp, mlp
 from atvla_jax.vision_encoder import patchify
 
@@ -57,8 +57,8 @@ def init_tactile_encoder(key, cfg: Config) -> dict:
     }
 
 
-def tactile_encoder(params: dict, touch: jax.Array, cfg: Config) -> jax.Array:
+def tactile_encoder(params: dict, touch: jax.Array, cfg: Config, *, compute: Compute = COMPUTE) -> jax.Array:
     """`obs["tactile"][cfg.tactile_format]` `[B, P, ...]` -> tactile token `[B, D_expert]`."""
     _, features, _ = SPECS[cfg.tactile_format]
-    x = features(params["features"], touch.astype(jnp.dtype(cfg.dtype)), cfg)
+    x = features(params["features"], touch.astype(jnp.dtype(compute.dtype)), cfg)
     return mlp(params["head"], x)

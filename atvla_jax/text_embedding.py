@@ -4,7 +4,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.layers import init_embedding
 
 
@@ -16,9 +16,10 @@ def init_text_embedding(key, cfg: Config) -> dict:
     }
 
 
-def text_embedding(params: dict, instruction: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
+def text_embedding(params: dict, instruction: jax.Array, cfg: Config, *,
+                   compute: Compute = COMPUTE) -> tuple[jax.Array, jax.Array]:
     """Token ids `[B, L]` (0 = pad, L <= max_text_tokens) -> (tokens `[B, L, D]`, valid mask `[B, L]`)."""
-    dtype = jnp.dtype(cfg.dtype)
+    dtype = jnp.dtype(compute.dtype)
     length = instruction.shape[1]
     tokens = jnp.take(params["token"], instruction, axis=0).astype(dtype)
     tokens = tokens + params["position"][:length].astype(dtype)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.config import Config
+from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.conv_stem import conv_stem, init_conv_stem
 from atvla_jax.layers import dense, init_dense, init_embedding, init_layer_norm, init_mlp, layer_norm, mlp
 from atvla_jax.transformer_block import init_transformer_stack, transformer_stack
@@ -49,9 +49,9 @@ def patchify(images: jax.Array, patch: int) -> jax.Array:
     return x.reshape(b, c, (h // patch) * (w // patch), patch * patch * ch)
 
 
-def vision_encoder(params: dict, images: jax.Array, cfg: Config) -> jax.Array:
+def vision_encoder(params: dict, images: jax.Array, cfg: Config, *, compute: Compute = COMPUTE) -> jax.Array:
     """Camera images `[B, C, H, W, 3]` in [0, 1] -> image tokens `[B, C*N, slow_width]`."""
-    dtype = jnp.dtype(cfg.dtype)
+    dtype = jnp.dtype(compute.dtype)
     b, c = images.shape[:2]
     if cfg.image_norm == "standard":
         x = ((images - jnp.asarray(SIM_IMAGE_MEAN)) / jnp.asarray(SIM_IMAGE_STD)).astype(dtype)

@@ -44,9 +44,10 @@ OBS_MODES = ("state", "vision", "raw")
 ACTION_MODES = ("delta", "absolute")
 REWARDS = ("progress", "stage")
 OBS_DIM = env_lib.ACTION_DIM + env_lib.N_PADS * 6 + 1 + PRIVILEGED_DIM + 1  # 48
-_POSE = jnp.asarray([1, 1, 1, 0, 0, 0, 0] * 2, bool)
-_ANGLE = jnp.asarray([0, 0, 0, 1, 1, 1, 0] * 2, bool)
-_GRIP = jnp.asarray([0, 0, 0, 0, 0, 0, 1] * 2, bool)
+_AXES = env_lib.ARM_AXES * len(env_lib.ARMS)  # what each of the 14 action dims is
+_POSE = jnp.asarray([a in ("x", "y", "z") for a in _AXES], bool)
+_ANGLE = jnp.asarray([a in ("roll", "pitch", "yaw") for a in _AXES], bool)
+_GRIP = jnp.asarray([a == "grip" for a in _AXES], bool)
 
 
 def _symlog(x):

@@ -3,7 +3,8 @@
 Flat geom colour with simple shading: Lambert against one fixed directional light plus ambient,
 with the surface normal computed analytically at the hit point for planes, spheres, capsules,
 ellipsoids and boxes (other types shade as if facing the camera). Pixels that hit nothing get
-the background colour. Cameras are MJCF `<camera>`s, so MJX kinematics moves the wrist cameras.
+the background colour. Cameras are MJCF `<camera>`s, so MJX kinematics moves the wrist cameras;
+`render_poses` takes camera poses directly (`look_at`), for a view that is not in the model (third_person.py).
 Cost grows with (pixels x geoms in the ray groups): keep scenes small; measured ~0.25 ms per
 32 x 32 image per env on CPU.
 """
@@ -55,6 +56,16 @@ def _normal(m, d, gid, p):
   return n / jnp.maximum(jnp.linalg.norm(n), 1e-9)
 
 
+def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+  """[3, 3] camera-to-world rotation (columns: the camera's x, y, z axes; it looks along its -z) of a camera at
+  `pos` looking at `target`: what MJX keeps in `cam_xmat`, for a camera that is not in the model."""
+  f = np.asarray(target, float) - np.asarray(pos, float)
+  f /= np.linalg.norm(f)
+  x = np.cross(f, up)
+  x /= np.linalg.norm(x)
+  return np.stack([x, np.cross(x, f), -f], 1).astype(np.float32)
+
+
 def render(m, d, cam_ids: Sequence[int], geom_rgb: jax.Array, dirs: np.ndarray, h: int, w: int,
            depth: bool = False, bodyexclude: Sequence[int] | int = -1):
   """[C, H, W, 3] RGB in [0, 1] (and [C, H, W] depth, metres along the ray, if `depth`).
@@ -64,8 +75,16 @@ def render(m, d, cam_ids: Sequence[int], geom_rgb: jax.Array, dirs: np.ndarray, 
   All cameras' rays go through one vmap, so the ray caster is compiled once.
   """
   ids = np.asarray(cam_ids)
-  origins = jnp.repeat(d.cam_xpos[ids], h * w, axis=0)  # [C * N, 3]
-  world_dirs = jnp.einsum("cnj,ckj->cnk", jnp.asarray(dirs), d.cam_xmat[ids]).reshape(-1, 3)
+  return render_poses(m, d, d.cam_xpos[ids], d.cam_xmat[ids], geom_rgb, dirs, h, w, depth, bodyexclude)
+
+
+def render_poses(m, d, pos, xmat, geom_rgb: jax.Array, dirs: np.ndarray, h: int, w: int,
+                 depth: bool = False, bodyexclude: Sequence[int] | int = -1):
+  """`render` from C camera poses given directly: `pos` [C, 3] world positions, `xmat` [C, 3, 3] camera-to-world
+  rotations (`look_at`), e.g. a third-person view that is not a camera of the model."""
+  n_cam = pos.shape[0]
+  origins = jnp.repeat(jnp.asarray(pos), h * w, axis=0)  # [C * N, 3]
+  world_dirs = jnp.einsum("cnj,ckj->cnk", jnp.asarray(dirs), jnp.asarray(xmat)).reshape(-1, 3)
 
   def one(origin, v):
     dist, gid = mjx.ray(m, d, origin, v, geomgroup=RENDER_GROUPS, bodyexclude=bodyexclude)
@@ -78,7 +97,7 @@ def render(m, d, cam_ids: Sequence[int], geom_rgb: jax.Array, dirs: np.ndarray, 
     return rgb, jnp.where(hit, dist, 0.0)
 
   rgb, dist = jax.vmap(one)(origins, world_dirs)
-  rgb = jnp.clip(rgb, 0.0, 1.0).reshape(len(ids), h, w, 3)
+  rgb = jnp.clip(rgb, 0.0, 1.0).reshape(n_cam, h, w, 3)
   if depth:
-    return rgb, dist.reshape(len(ids), h, w)
+    return rgb, dist.reshape(n_cam, h, w)
   return rgb

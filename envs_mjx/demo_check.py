@@ -5,7 +5,8 @@
 
 All episodes run as vmapped batches of `--chunk` envs (default: all N in one batch). `--video K` also writes
 the first K of those episodes (same keys) as MP4 (GIF without PyAV), drawn as the policy videos of
-`train.main eval --video` are (envs_mjx/episode_video.py); the oracle has no gate, so that row reads n/a.
+`train.main eval --video` are (envs_mjx/episode_video.py, with the third-person view of envs_mjx/third_person.py);
+the oracle has no gate, so that row reads n/a.
 """
 from __future__ import annotations
 
@@ -27,22 +28,26 @@ def check(task: str, episodes: int, seed: int, blind: bool = False, chunk: int |
           "stages": {n: float(r) for n, r in zip(env.stage_names, rates)}}
 
 
-def write_videos(task: str, videos: int, seed: int, out: str, blind: bool = False) -> list[str]:
+def write_videos(task: str, videos: int, seed: int, out: str, blind: bool = False, view: str = "auto") -> list[str]:
   """Record the first `videos` scripted episodes of `check(task, ..., seed)` (with cameras) and write one video
-  each under `out` (<task>_scripted_<touch|blind>_ep<i>_<success|failure>.mp4); returns the files."""
+  each under `out` (<task>_scripted_<touch|blind>_ep<i>_<success|failure>.mp4); returns the files. `view`: the
+  third-person panel's backend (envs_mjx/third_person.py: auto | raycast | mujoco), or "off"."""
   import jax
   import numpy as np
 
   import envs_mjx
   import envs_mjx.tasks as tasks_lib
-  from envs_mjx import episode_video, rollout
+  from envs_mjx import episode_video, rollout, third_person
   env = envs_mjx.make(task)
   keys = rollout.episode_keys(seed, videos, tasks_lib.task_id(task))
-  states, frames = jax.device_get(rollout.batched_episode(env, blind, True)(keys))
+  record = lambda s, a: {**rollout.record_frame(s, a), "qpos": s.data.qpos}  # noqa: E731  (+ qpos: the view)
+  states, frames = jax.device_get(jax.jit(jax.vmap(lambda k: rollout.episode(env, k, blind, record)))(keys))
   reached = np.asarray(states.success)  # [K, n_stages]
+  size = episode_video.third_person_size(frames["images"].shape[-2])
+  views, caption = third_person.episode_views(env, states.params, frames["qpos"], size, view)
   label = f"scripted {'blind' if blind else 'touch'}"
   return [episode_video.write_episode(out, task, label, i, {k: np.asarray(v[i]) for k, v in frames.items()},
-                                      reached[i], env.stage_names) for i in range(videos)]
+                                      reached[i], env.stage_names, views[i], caption) for i in range(videos)]
 
 
 def main(argv=None) -> int:
@@ -57,6 +62,9 @@ def main(argv=None) -> int:
   p.add_argument("--video", type=int, default=0, metavar="K",
                  help="also write the first K episodes as videos (one more compile, with cameras)")
   p.add_argument("--video-dir", default="runs/demo_check/videos", help="folder of the videos")
+  p.add_argument("--video-view", default="auto", choices=["auto", "raycast", "mujoco", "off"],
+                 help="the videos' third-person panel (envs_mjx/third_person.py; auto = MuJoCo's GL renderer when "
+                      "MUJOCO_GL is egl/osmesa/glfw and works, else our ray caster)")
   a = p.parse_args(argv)
   if a.task not in envs_mjx.tasks():
     p.error(f"unknown task {a.task!r}; valid tasks: {', '.join(envs_mjx.tasks())}")
@@ -74,7 +82,7 @@ def main(argv=None) -> int:
     for name, r in res["stages"].items():
       print(f"  {name:<16s} {100 * r:6.1f} %")
   if a.video > 0:
-    for path in write_videos(a.task, a.video, a.seed, a.video_dir, a.blind):
+    for path in write_videos(a.task, a.video, a.seed, a.video_dir, a.blind, a.video_view):
       print("wrote", path, file=sys.stderr if a.json else sys.stdout)
   return 0
 

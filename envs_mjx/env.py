@@ -23,7 +23,12 @@ from envs_mjx import tactile
 from envs_mjx.task import PRIVILEGED_DIM, Handles, TaskSpec
 
 CONTROL_DT = 0.04
-ACTION_DIM = 14
+# The layout of the 14-D state and action (docs/interfaces.md), the one source of it: per arm, left then right,
+# a pose target (position in m, orientation in rad) and the grip command in [0, 1].
+ARM_AXES = ("x", "y", "z", "roll", "pitch", "yaw", "grip")
+ARMS = ("left", "right")
+ACTION_DIM = len(ARMS) * len(ARM_AXES)  # 14
+GRIP_DIMS = tuple(i for i, axis in enumerate(ARM_AXES * len(ARMS)) if axis == "grip")  # (6, 13)
 N_PADS = 4
 N_CAMERAS = 3
 
@@ -167,8 +172,8 @@ class Env:
   # ---- reset / step -----------------------------------------------------------------------
   def reset(self, key) -> State:
     """A new episode: sample the task's parameters, place objects, grippers at home."""
-    k_params, k_obs, k_rng = jax.random.split(key, 3)
-    params = self.spec.sample(self.h, k_params)
+    _, k_obs, k_rng = jax.random.split(key, 3)
+    params = self.episode_params(key)
     m = self.spec.apply(self.h, self.mx, params)
     qpos = jnp.asarray(self.mj_model.qpos0).at[self._pose_joints].set(
         jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6].reshape(-1)))
@@ -183,6 +188,11 @@ class Env:
         params=params, task_state=self.spec.init_task_state(self.h), reward=z, done=jnp.zeros((), bool),
         info={"rng": k_rng, "step": jnp.zeros((), jnp.int32), "target": jnp.asarray(HOME_ACTION),
               "nonfinite_action": jnp.zeros((), bool)})
+
+  def episode_params(self, key) -> dict:
+    """The episode parameters `reset(key)` samples (scene layout, colours, hidden physics): with the recorded
+    qpos they re-render an episode after the fact (envs_mjx/third_person.py)."""
+    return self.spec.sample(self.h, jax.random.split(key, 3)[0])
 
   def _ctrl(self, target) -> jax.Array:
     t = target.reshape(2, 7)

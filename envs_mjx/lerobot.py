@@ -34,13 +34,14 @@ import sys
 
 import numpy as np
 
+from envs_mjx.env import ARM_AXES, ARMS
+
 CODEBASE_VERSION = "v2.1"
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 CAMERAS = ("head", "left_wrist", "right_wrist")  # = envs_mjx.scene.CAMERA_NAMES (docs/interfaces.md order)
-_ARM_DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "grip")
-POSE_NAMES = [f"{arm}_{d}" for arm in ("left", "right") for d in _ARM_DIMS]
+POSE_NAMES = [f"{arm}_{d}" for arm in ARMS for d in ARM_AXES]
 # Our per-frame shard fields -> LeRobot feature keys (names for the 14-D layouts of docs/interfaces.md).
 FRAME_FEATURES = {
     "state": ("observation.state", POSE_NAMES),

@@ -1,13 +1,49 @@
-"""Batched rollouts: `jax.vmap` over envs x `lax.scan` over time, chunked to bounded memory."""
+"""Episodes: one runner (`run_episode`: `lax.scan` over the controller's ticks) for any controller, batched by
+`jax.vmap` over envs and chunked to bounded memory.
+
+A `Controller` is what drives an episode: the task's scripted oracle (`scripted_controller`, one action per
+tick) or a policy (`train.evaluate`: a fresh action chunk per tick, of which the first few are executed).
+"""
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from envs_mjx.env import Env
+from envs_mjx.env import Env, State
+
+
+class Controller(NamedTuple):
+  """`init(state) -> carry` at reset; `act(carry, state) -> (actions [n, 14], carry, info)` each tick: the `n`
+  actions (fixed per controller) run before the next tick, `info` (any pytree) goes to the frame records."""
+
+  init: Callable[[State], Any]
+  act: Callable[[Any, State], tuple[jax.Array, Any, Any]]
+
+
+def run_episode(env: Env, controller: Controller, key, ticks: int, record: Callable | None = None):
+  """One episode (vmap it): reset from `key`, then `ticks` ticks of `controller`, each stepping the env through
+  its actions. `record(state, action, next_state, info) -> frame` (a pytree) per control step, or None.
+
+  Returns (final State, frames `[ticks * n, ...]` or None).
+  """
+  state = env.reset(key)
+
+  def tick(carry, _):
+    state, c = carry
+    actions, c, info = controller.act(c, state)
+
+    def control_step(s, action):
+      nxt = env.step(s, action)
+      return nxt, (record(s, action, nxt, info) if record is not None else None)
+
+    state, frames = jax.lax.scan(control_step, state, actions)
+    return (state, c), frames
+
+  (state, _), frames = jax.lax.scan(tick, (state, controller.init(state)), None, length=ticks)
+  return state, jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), frames)  # [ticks, n, ...] -> [T, ...]
 
 
 def scripted_policy(env: Env, blind: bool = False):
@@ -22,6 +58,17 @@ def scripted_policy(env: Env, blind: bool = False):
     return ctl.act(c, state, touch)
 
   return ctl.init, act
+
+
+def scripted_controller(env: Env, blind: bool = False) -> Controller:
+  """The task's scripted oracle (`scripted_policy`) as a `Controller`: one action per tick."""
+  init, act = scripted_policy(env, blind)
+
+  def tick(c, state):
+    action, c = act(c, state)
+    return action[None], c, None
+
+  return Controller(init, tick)
 
 
 def to_uint8(x):
@@ -43,19 +90,9 @@ def record_frame(state, action) -> dict:
 
 def episode(env: Env, key, blind: bool = False, record: Callable | None = record_frame,
             horizon: int | None = None):
-  """One scripted episode (vmap it): (final State, per-frame records [T, ...] or None)."""
-  init, act = scripted_policy(env, blind)
-  state = env.reset(key)
-  c = init(state)
-
-  def body(carry, _):
-    state, c = carry
-    action, c = act(c, state)
-    frame = record(state, action) if record is not None else None
-    return (env.step(state, action), c), frame
-
-  (state, _), frames = jax.lax.scan(body, (state, c), None, length=horizon or env.horizon)
-  return state, frames
+  """One scripted episode (vmap it): (final State, per-frame records `record(state, action)` [T, ...] or None)."""
+  frame = None if record is None else (lambda s, action, nxt, info: record(s, action))
+  return run_episode(env, scripted_controller(env, blind), key, horizon or env.horizon, frame)
 
 
 @functools.lru_cache(maxsize=None)

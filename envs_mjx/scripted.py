@@ -36,7 +36,9 @@ def pose7(pos, yaw=0.0, grip=0.0, roll=0.0, pitch=0.0):
                                      jnp.asarray(yaw, jnp.float32), jnp.asarray(grip, jnp.float32)])])
 
 
-_STEP = np.array(([MAX_LIN_STEP] * 3 + [MAX_ANG_STEP] * 3 + [MAX_GRIP_STEP]) * 2, np.float32)
+_AXIS_STEP = {"x": MAX_LIN_STEP, "y": MAX_LIN_STEP, "z": MAX_LIN_STEP, "roll": MAX_ANG_STEP,
+              "pitch": MAX_ANG_STEP, "yaw": MAX_ANG_STEP, "grip": MAX_GRIP_STEP}
+_STEP = np.array([_AXIS_STEP[a] for a in env_lib.ARM_AXES] * len(env_lib.ARMS), np.float32)
 
 
 def advance(cstate: dict, goals, done, timeouts=None, speed=None) -> dict:

@@ -2,7 +2,7 @@
 # Closed-loop eval of one model on every task in one lent-GPU call (carry: [".whl"] and the model folder if it is
 # not tracked): one process per task in parallel, EPISODES unseen scenes each (eval seed SEED, EXEC actions per
 # chunk). MODEL (a run's pretrain folder or an exported checkpoint), TASKS, EPISODES (200), EXEC (4), SEED (1000),
-# EVAL_T (per-task timeout, 300 s), RUN. $OUT gets eval_all.json (every task's table) and the logs' tails.
+# EVAL_T (per-task timeout, 120 s), RUN. $OUT gets eval_all.json (every task's table) and the logs' tails.
 # Sourced by gpu_recipe.sh after training (gpu_setup.sh already done there).
 set -uo pipefail
 [ -n "${GPU_SETUP_DONE:-}" ] || { source scripts/gpu_setup.sh || exit 1; export XLA_PYTHON_CLIENT_PREALLOCATE=false; }
@@ -11,7 +11,7 @@ TASKS="${TASKS:-stamp wipe_vase unscrew_lid unzip_bag pick_place open_drawer}"
 mkdir -p "$OUT_DIR" "$RUN"
 E0=$(date +%s)
 for t in $TASKS; do
-  timeout "${EVAL_T:-300}" python -m train.main eval --run "$RUN/eval_$t" --models "$MODEL" --eval-tasks "$t" \
+  timeout "${EVAL_T:-120}" python -m train.main eval --run "$RUN/eval_$t" --models "$MODEL" --eval-tasks "$t" \
     --episodes "${EPISODES:-200}" --eval-batch "${EPISODES:-200}" --exec-steps "${EXEC:-4}" --eval-seed "${SEED:-1000}" \
     --no-progress > "$RUN/eval_$t.log" 2>&1 &
 done

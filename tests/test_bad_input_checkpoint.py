@@ -17,7 +17,7 @@ from train.normalization import NormStats
 from train.trainer import load_policy
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 CFG = config.get("sim_small", variant="Ex0", **TINY)
 

@@ -17,7 +17,7 @@ from atvla_jax.observations import ObservationError
 from train import policy as train_policy
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 CFG = config.get("sim_small", variant="Ex3", **TINY)
 B = 3
@@ -29,7 +29,7 @@ def make_obs(seed=0, batch=B):
     return {"images": r.random((batch, CFG.n_cameras, s, s, 3), np.float32),
             "instruction": r.integers(1, CFG.vocab_size, (batch, CFG.max_text_tokens)).astype(np.int32),
             "state": r.standard_normal((batch, CFG.state_dim)).astype(np.float32),
-            "tactile": {"force6d": (r.standard_normal((batch, 4, 6)) * 5).astype(np.float32)}}
+            "tactile": {"force6d": (r.standard_normal((batch, *CFG.tactile_shape("force6d"))) * 5).astype(np.float32)}}
 
 
 def poisoned(obs, path, index, value):

@@ -5,8 +5,12 @@ import numpy as np
 import pytest
 
 import envs_mjx
+from atvla_jax.config import TACTILE_FORMATS
+from atvla_jax.config import get as model_config
 from envs_mjx import language
 from envs_mjx.env import HOME_ACTION
+
+MODEL = model_config("sim_small", image_size=16)  # the model config the 16-pixel env feeds
 
 
 @pytest.fixture(scope="module")
@@ -46,9 +50,9 @@ def test_reset_and_step_have_the_documented_shapes_and_no_nan(first):
     obs = s.obs
     assert obs["images"].shape == (3, 16, 16, 3) and obs["images"].dtype == jnp.float32
     assert obs["state"].shape == (14,)
-    assert obs["tactile"]["force6d"].shape == (4, 6)
-    assert obs["tactile"]["marker2d"].shape == (4, 63, 2)
-    assert obs["tactile"]["vt_image"].shape == (4, 16, 16, 3)
+    for fmt in TACTILE_FORMATS:  # the shapes the model reads (the pad and marker counts have one source each)
+      assert obs["tactile"][fmt].shape == MODEL.tactile_shape(fmt), fmt
+    assert obs["tactile"]["force6d"].shape == (4, 6) and obs["tactile"]["marker2d"].shape == (4, 63, 2)
     assert obs["contact"].shape == ()
     assert obs["instruction"].shape == (16,) and obs["instruction"].dtype == jnp.int32
     assert s.success.shape == (2,)

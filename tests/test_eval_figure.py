@@ -80,7 +80,7 @@ def test_every_eval_writes_its_summary_figure(tmp_path, monkeypatch):
     import train.closed_loop as closed_loop
     from train.evaluate import EvalConfig
     lp = types.SimpleNamespace(cfg=types.SimpleNamespace(variant="Ex0", name="sim_small", image_size=32),
-                               meta={"step": 1, "sha256": "0"}, stats=None, params=None)
+                               meta={"step": 1, "sha256": "0"}, stats=None, params=None, compute=None)
     monkeypatch.setattr(closed_loop, "load_policy", lambda path: lp)
     monkeypatch.setattr(closed_loop, "touch_modes", lambda cfg, ecfg: {"none": None})
     monkeypatch.setattr(closed_loop.envs_mjx, "make", lambda task, **kw: None)

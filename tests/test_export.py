@@ -15,7 +15,7 @@ from train.synthetic import write_synthetic_shards
 from train.trainer import load_policy, train_stage
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@ settings map onto serve_bench's arguments."""
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.fast_stream_study import best_serve_bench_args, count_launches, serve_bench_args, variants
 from atvla_jax import config
-from atvla_jax.serve_bench import parse_args
+from atvla_jax.bench.fast_stream_study import best_serve_bench_args, count_launches, serve_bench_args, variants
+from atvla_jax.bench.serve_bench import compute_of, parse_args
 
 
 def _compiled(unroll: bool):
@@ -43,3 +43,7 @@ def test_best_variant_becomes_serve_bench_arguments_that_parse():
     args = parse_args(["--config", "go1", *best])  # serve_bench reads them back as the same settings
     assert args.unroll_steps and args.attention_impl == "cudnn" and args.expert_kernels == "pallas"
     assert args.xla_flags == best[6]
+    assert compute_of(args) == config.Compute(unroll_steps=True, expert_attention="cudnn", expert_dense="pallas")
+    # the flag values from before config.Compute ("xla" for two different things) still read as they meant
+    old = compute_of(parse_args(["--attention-impl", "xla", "--expert-kernels", "xla", "--dtype", "bf16"]))
+    assert old == config.Compute(dtype="bfloat16", expert_attention="dot_product", expert_dense="jnp")

@@ -16,7 +16,7 @@ from train.synthetic import write_synthetic_shards
 from train.trainer import train_stage
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 
 def _fake_scenes(root, tasks=("stamp", "pick_place"), n=5, image_size=16, seed=0):

@@ -6,11 +6,11 @@ import jax.numpy as jnp
 import pytest
 
 from atvla_jax import config
-from atvla_jax import kernel_bench as kb
+from atvla_jax.bench import kernel_bench as kb
 
 
 def test_candidates_follow_tritons_rules_and_cover_the_defaults():
-    from atvla_jax.fused_dense import check_block
+    from atvla_jax.kernels.dense import check_block
     shapes = kb.block_shapes(config.get("go1"))
     assert [s.kind for s in shapes].count("attention") == 2 and len(shapes) == 7
     for shape in shapes:
@@ -31,7 +31,7 @@ def test_cpu_run_checks_every_tiling_against_jnp(tmp_path):
     result = json.loads(out.read_text())
     assert result["timing"] == "wall" and len(result["shapes"]) == 7
     for entry in result["shapes"]:
-        assert [r["impl"] for r in entry["rows"]] == ["xla", "pallas"], entry["name"]
+        assert [r["impl"] for r in entry["rows"]] == ["jnp", "pallas"], entry["name"]
         for r in entry["rows"]:
             assert "error" not in r and r["max_abs_err"] < 1e-4 and r["us"] > 0 and r["gb_per_s"] > 0, r
 
@@ -42,8 +42,8 @@ def test_profile_name_is_the_lowered_kernels_name(monkeypatch, name):
     one the kernel lowers with (cross-platform lowering for cuda, on CPU)."""
     from jax import export
 
-    from atvla_jax import fused_attention as fa
-    from atvla_jax import fused_dense as fd
+    from atvla_jax.kernels import attention as fa
+    from atvla_jax.kernels import dense as fd
     monkeypatch.setattr(fd, "interpret_mode", lambda: False)
     monkeypatch.setattr(fa, "interpret_mode", lambda: False)
     shape = next(s for s in kb.block_shapes(config.get("go1")) if s.name == name)

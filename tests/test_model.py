@@ -8,7 +8,7 @@ import pytest
 
 from atvla_jax import config, policy
 from atvla_jax.action_expert import action_expert, layer_caches, time_conditioning
-from atvla_jax.config import VARIANTS
+from atvla_jax.config import TACTILE_FORMATS, VARIANTS, Compute
 from atvla_jax.fast_stream import fast_tokens, query_switch
 from atvla_jax.observations import ObservationError
 
@@ -21,16 +21,14 @@ def make_obs(seed, cfg, batch=3):
     rng = np.random.default_rng(seed)
     instruction = rng.integers(1, cfg.vocab_size, (batch, cfg.max_text_tokens)).astype(np.int32)
     instruction[:, -4:] = 0  # padding
-    s, v = cfg.image_size, cfg.vt_image_size
+    s = cfg.image_size
+    draw = {"force6d": lambda shape: rng.standard_normal(shape) * 5, "marker2d": rng.standard_normal,
+            "vt_image": rng.random}
     return {
         "images": rng.random((batch, cfg.n_cameras, s, s, 3), np.float32),
         "instruction": instruction,
         "state": rng.standard_normal((batch, cfg.state_dim)).astype(np.float32),
-        "tactile": {
-            "force6d": (rng.standard_normal((batch, 4, 6)) * 5).astype(np.float32),
-            "marker2d": rng.standard_normal((batch, 4, 63, 2)).astype(np.float32),
-            "vt_image": rng.random((batch, 4, v, v, 3), np.float32),
-        },
+        "tactile": {fmt: draw[fmt]((batch, *cfg.tactile_shape(fmt))).astype(np.float32) for fmt in TACTILE_FORMATS},
     }
 
 
@@ -98,7 +96,7 @@ def test_actions_depend_on_touch_only_when_the_gate_is_active(gated, bias, depen
 
 
 @pytest.mark.parametrize("variant", ["Ex3", "Ex7"])  # force6d and vt_image; Ex0/Ex1 fast paths are checked above
-def test_fast_stream_on_cached_slow_stream_equals_fused_policy(variant):
+def test_fast_stream_on_cached_slow_stream_equals_the_one_program_policy(variant):
     cfg = dataclasses.replace(TINY, variant=variant)
     params = policy.init(jax.random.key(7), cfg)
     obs, key = make_obs(8, cfg), jax.random.key(9)
@@ -217,53 +215,67 @@ def test_bf16_serving_matches_f32_roughly(gated):
     cfg, params = gated
     obs, key = make_obs(19, cfg), jax.random.key(4)
     a32, _ = policy.policy_apply(params, obs, key, cfg)
-    bcfg = dataclasses.replace(cfg, dtype="bfloat16")
-    a16, _ = policy.policy_apply(policy.cast_params(params, jnp.bfloat16), obs, key, bcfg)
+    a16, _ = policy.policy_apply(policy.cast_params(params, jnp.bfloat16), obs, key, cfg,
+                                 compute=Compute(dtype="bfloat16"))
     assert a16.dtype == jnp.float32
     err = float(jnp.mean(jnp.abs(a16 - a32))) / float(jnp.mean(jnp.abs(a32)))
     assert err < 0.1
 
 
-def test_fused_attention_kernel_gives_the_same_actions_as_ours(gated):
-    """attention_impl="xla" (jax.nn.dot_product_attention, the path "cudnn" takes on GPU) == "einsum"."""
+def test_dot_product_attention_gives_the_same_actions_as_ours(gated):
+    """expert_attention="dot_product" (jax.nn.dot_product_attention, the call "cudnn" makes on GPU) == "einsum"."""
     cfg, params = gated
     obs, key = make_obs(21, cfg), jax.random.key(22)
     cache = policy.slow_stream(params, obs, cfg)
     a, p = policy.fast_stream(params, cache, obs, key, cfg)
-    fused = dataclasses.replace(cfg, attention_impl="xla")
-    b, q = policy.fast_stream(params, cache, obs, key, fused)
+    b, q = policy.fast_stream(params, cache, obs, key, cfg, compute=Compute(expert_attention="dot_product"))
     assert float(jnp.max(jnp.abs(a - b))) <= 1e-5
     np.testing.assert_array_equal(p, q)
-    with pytest.raises(ValueError, match="attention_impl"):
-        config.get("sim_small", attention_impl="flash")
+    with pytest.raises(ValueError, match="expert_attention"):
+        Compute(expert_attention="flash")
 
 
-@pytest.mark.parametrize("kernels,attention", [("pallas", "einsum"), ("pallas", "xla"), ("pallas", "pallas"),
-                                               ("xla", "pallas")])
-def test_pallas_kernels_give_the_same_actions(gated, kernels, attention):
-    """The Pallas kernels (`fused_dense`, `fused_attention`; Pallas' interpreter on CPU; tokens padded to a
+@pytest.mark.parametrize("dense,attention", [("pallas", "einsum"), ("pallas", "dot_product"), ("pallas", "pallas"),
+                                             ("jnp", "pallas")])
+def test_pallas_kernels_give_the_same_actions(gated, dense, attention):
+    """The Pallas kernels (`kernels.dense`, `kernels.attention`; Pallas' interpreter on CPU; tokens padded to a
     power of 2, the cache's keys to the kernel's blocks, the pads masked) == the jnp expert."""
     cfg, params = gated
     obs, key = make_obs(23, cfg), jax.random.key(24)
     cache = policy.slow_stream(params, obs, cfg)
     a, p = policy.fast_stream(params, cache, obs, key, cfg)
-    fused = dataclasses.replace(cfg, expert_kernels=kernels, attention_impl=attention)
-    b, q = policy.fast_stream(params, cache, obs, key, fused)
+    b, q = policy.fast_stream(params, cache, obs, key, cfg, compute=Compute(expert_dense=dense,
+                                                                             expert_attention=attention))
     assert a.shape == b.shape
     assert float(jnp.max(jnp.abs(a - b))) <= 1e-4 * max(1.0, float(jnp.max(jnp.abs(a))))
     np.testing.assert_array_equal(p, q)
 
 
-def test_pallas_expert_kernels_refuse_per_sample_flow_times(gated):
+def test_pallas_expert_dense_refuses_per_sample_flow_times(gated):
     """Training's per-sample flow times need the jnp expert: a clear error, not a wrong broadcast."""
     cfg, params = gated
-    fused = dataclasses.replace(cfg, expert_kernels="pallas")
+    pallas = Compute(expert_dense="pallas")
     obs = make_obs(25, cfg)
     cache = policy.slow_stream(params, obs, cfg)
     block_mod, final_mod = time_conditioning(params["expert"], jnp.array([0.1, 0.5, 0.9]), cfg)
     x_t = jnp.zeros((3, cfg.chunk, cfg.action_dim))
     cond = jnp.zeros((3, cfg.expert_width))
     with pytest.raises(ValueError, match="one flow time"):
-        action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, fused), cache.mask, fused)
-    with pytest.raises(ValueError, match="expert_kernels"):
-        config.get("sim_small", expert_kernels="triton")
+        action_expert(params["expert"], cond, x_t, block_mod, final_mod, layer_caches(cache, pallas), cache.mask, cfg,
+                      compute=pallas)
+    with pytest.raises(ValueError, match="expert_dense"):
+        Compute(expert_dense="triton")
+
+
+def test_compute_options_are_not_the_model_config():
+    """How the model runs is `Compute`, never a field of the model config a checkpoint must match; the names
+    they had inside it (a checkpoint from before) map onto `Compute`, "xla" to what it meant in each."""
+    with pytest.raises(ValueError, match="how the model is computed"):
+        config.get("sim_small", dtype="bfloat16")
+    fields = {f.name for f in dataclasses.fields(config.Config)}
+    assert not fields & ({f.name for f in dataclasses.fields(Compute)} | set(config.LEGACY_COMPUTE))
+    old = {**dataclasses.asdict(TINY), "dtype": "bfloat16", "unroll_steps": True, "attention_impl": "xla",
+           "expert_kernels": "xla"}
+    model, compute = config.split_legacy(old)
+    assert config.Config(**model) == TINY
+    assert compute == Compute(dtype="bfloat16", unroll_steps=True, expert_attention="dot_product", expert_dense="jnp")

@@ -15,7 +15,7 @@ from atvla_jax.dit_block import CROSS_GATE
 from atvla_jax.vision_encoder import vision_encoder
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 B = 3
 

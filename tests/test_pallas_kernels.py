@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from atvla_jax.attention import attend, head_major
-from atvla_jax.fused_attention import fused_attention, key_bias, pad_keys, padded_length
-from atvla_jax.fused_dense import modulated_dense, residual_dense
+from atvla_jax.kernels.attention import key_bias, pad_keys, padded_length, pallas_attention
+from atvla_jax.kernels.dense import modulated_dense, residual_dense
 from atvla_jax.layers import layer_norm
 
 RNG = np.random.default_rng(0)
@@ -31,16 +31,16 @@ def test_residual_dense_is_gated_residual():
     np.testing.assert_allclose(residual_dense(res, y, gate, w), res + gate * (y @ w), atol=2e-5, rtol=1e-5)
 
 
-def test_fused_attention_matches_attend_with_grouped_heads_and_a_ragged_mask():
+def test_pallas_attention_matches_attend_with_grouped_heads_and_a_ragged_mask():
     q, k, v = _normal(2, 32, 4, 64), _normal(2, 100, 2, 64), _normal(2, 100, 2, 64)
     mask = jnp.asarray(RNG.random((2, 100)) < 0.6).at[:, 0].set(True)
     t = padded_length(100)
     assert t % 64 == 0 and t >= 100
-    out = fused_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(mask, t))
+    out = pallas_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(mask, t))
     np.testing.assert_allclose(out, attend(q, *head_major(k, v), mask)[0], atol=2e-6)
     assert padded_length(17) == 32 and padded_length(32) == 32
     late = mask.at[:, :70].set(False)  # the whole first key block masked: no inf - inf, no NaN
-    out = fused_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(late, t))
+    out = pallas_attention(q, pad_keys(k, t), pad_keys(v, t), key_bias(late, t))
     np.testing.assert_allclose(out, attend(q, *head_major(k, v), late)[0], atol=2e-6)
 
 
@@ -58,7 +58,7 @@ def test_shape_rules_give_clear_errors():
         residual_dense(_normal(1, 16, 32), _normal(1, 16, 64), _normal(32), _normal(64, 64))
     q, k = _normal(1, 16, 2, 64), _normal(1, 100, 1, 64)
     with pytest.raises(ValueError, match="pad_keys"):
-        fused_attention(q, k, k, jnp.zeros((1, 100)))
+        pallas_attention(q, k, k, jnp.zeros((1, 100)))
 
 
 def test_kernels_lower_to_triton_for_cuda_without_a_gpu(monkeypatch):
@@ -66,8 +66,8 @@ def test_kernels_lower_to_triton_for_cuda_without_a_gpu(monkeypatch):
     kernel must become a Triton custom call (not Mosaic GPU, whose copies cap blocks at 256 per dim)."""
     from jax import export
 
-    from atvla_jax import fused_attention as fa
-    from atvla_jax import fused_dense as fd
+    from atvla_jax.kernels import attention as fa
+    from atvla_jax.kernels import dense as fd
     monkeypatch.setattr(fd, "interpret_mode", lambda: False)
     monkeypatch.setattr(fa, "interpret_mode", lambda: False)
     s, bf = jax.ShapeDtypeStruct, jnp.bfloat16
@@ -76,7 +76,7 @@ def test_kernels_lower_to_triton_for_cuda_without_a_gpu(monkeypatch):
                             s((1, 32, 1024), bf), s((1024,), bf), s((1024,), bf), s((1024, 4096), bf), s((4096,), bf)),
         "residual_dense_32x4096x1024_n16_k128": (fd.residual_dense, s((1, 32, 1024), bf), s((1, 32, 4096), bf), s((1024,), bf),
                            s((4096, 1024), bf), s((1024,), bf)),
-        "fused_attention_32x832_h16_kv8_d64_t64": (fa.fused_attention, s((1, 32, 16, 64), bf), s((1, 832, 8, 64), bf),
+        "pallas_attention_32x832_h16_kv8_d64_t64": (fa.pallas_attention, s((1, 32, 16, 64), bf), s((1, 832, 8, 64), bf),
                             s((1, 832, 8, 64), bf), s((1, 832), jnp.float32)),
     }
     triton = "__gpu$xla.gpu.triton"
@@ -94,13 +94,14 @@ def test_the_all_pallas_fast_stream_lowers_for_cuda(monkeypatch):
     from jax import export
 
     from atvla_jax import config, observations, policy
-    from atvla_jax import fused_attention as fa
-    from atvla_jax import fused_dense as fd
-    from atvla_jax.serve_bench import random_obs
+    from atvla_jax.bench.timing import random_obs
+    from atvla_jax.kernels import attention as fa
+    from atvla_jax.kernels import dense as fd
     from atvla_jax.slow_cache import SlowCache
     monkeypatch.setattr(fd, "interpret_mode", lambda: False)
     monkeypatch.setattr(fa, "interpret_mode", lambda: False)
-    cfg = config.get("sim", dtype="bfloat16", unroll_steps=True, expert_kernels="pallas", attention_impl="pallas")
+    cfg = config.get("sim")
+    compute = config.Compute(dtype="bfloat16", unroll_steps=True, expert_dense="pallas", expert_attention="pallas")
     params = jax.eval_shape(lambda k: policy.cast_params(policy.init(k, dataclasses.replace(cfg, slow_layers=1)),
                                                          jnp.bfloat16), jax.random.key(0))
     shape = (cfg.expert_layers, 1, cfg.n_slow_tokens, cfg.expert_kv_heads, cfg.expert_head_dim)
@@ -108,7 +109,8 @@ def test_the_all_pallas_fast_stream_lowers_for_cuda(monkeypatch):
                       mask=jax.ShapeDtypeStruct((1, cfg.n_slow_tokens), jnp.bool_))
     fast_in = observations.select_fast(random_obs(cfg, 1, 0), cfg)
     triton = "__gpu$xla.gpu.triton"
-    exported = export.export(jax.jit(lambda p, c, o, k: policy.fast_stream(p, c, o, k, cfg)), platforms=["cuda"],
+    exported = export.export(jax.jit(lambda p, c, o, k: policy.fast_stream(p, c, o, k, cfg, compute=compute)),
+                             platforms=["cuda"],
                              disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(
         params, cache, fast_in, jax.random.key(1))
     text = exported.mlir_module()

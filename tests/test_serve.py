@@ -39,7 +39,7 @@ def observation(rng, cfg=TINY):
     return {"images": rng.random((cfg.n_cameras, cfg.image_size, cfg.image_size, 3), np.float32),
             "instruction": rng.integers(3, 300, cfg.max_text_tokens).astype(np.int32),
             "state": rng.standard_normal(cfg.state_dim).astype(np.float32),
-            "tactile": {"force6d": (rng.standard_normal((4, 6)) * 2).astype(np.float32)}}
+            "tactile": {"force6d": (rng.standard_normal(cfg.tactile_shape("force6d")) * 2).astype(np.float32)}}
 
 
 def test_wire_format_round_trips_arrays_and_refuses_what_is_not_numeric():
@@ -174,7 +174,7 @@ def test_the_bench_reports_the_transport_overhead(runtime):
 
 
 def test_cli_serves_the_shipped_checkpoint_in_robot_units_and_stops_on_sigterm():
-    proc = subprocess.Popen([sys.executable, "-m", "atvla_jax.serve", "--checkpoint", "checkpoints/vanilla_sim_small",
+    proc = subprocess.Popen([sys.executable, "-m", "train.serve", "--checkpoint", "checkpoints/vanilla_sim_small",
                              "--port", "0", "--max-seconds", "300"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     try:

@@ -25,6 +25,9 @@ def test_shipped_checkpoint_loads_hash_matches_and_acts():
     lp = load_policy(ROOT)
     cfg = lp.cfg
     assert cfg.variant == "Ex0" and lp.stats.relative_actions
+    # written before config.Compute: its model config holds the compute options, which map onto Compute
+    assert {"dtype", "attention_impl", "expert_kernels"} <= set(meta["extra"]["model_config"])
+    assert lp.compute == policy.Compute() and "dtype" not in policy.config_to_json(cfg)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(lp.params))
     r = np.random.default_rng(0)
     s = cfg.image_size

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from atvla_jax.trace_summary import busy_time, find_trace, kernel_kind, summarize
+from atvla_jax.bench.trace_summary import busy_time, find_trace, kernel_kind, summarize
 
 GPU, HOST, STREAM, MODULES, OPS = 7, 1, 70, 71, 72
 

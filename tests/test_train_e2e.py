@@ -14,7 +14,7 @@ from train.metrics import read_jsonl
 from train.synthetic import write_synthetic_shards
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 
 def test_tiny_run_writes_its_table(tmp_path, capsys):

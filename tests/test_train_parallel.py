@@ -20,7 +20,7 @@ from train.synthetic import write_synthetic_shards
 from train.train_state import TrainState
 from train.train_step import make_train_step
 sys.path.insert(0, "tests")
-from test_train_tiny import TINY
+from tiny import TINY
 
 assert len(jax.devices()) == 4, jax.devices()
 out, tmp = sys.argv[1], sys.argv[2]
@@ -29,7 +29,7 @@ ds = DemoDataset(write_synthetic_shards(tmp, episodes=3, horizon=12, image_size=
 batches = [ds.sample(np.random.default_rng(s), 8, cfg.chunk, cfg.dual_stream) for s in range(2)]
 params = jax.device_get(policy.init_params(jax.random.PRNGKey(0), cfg))  # host copy: steps donate
 opt = adamw(AdamWConfig(lr=1e-2, warmup_steps=1, total_steps=10))
-res = {}
+res = {f"p0/{k}": v for k, v in flatten(params).items()}
 for n in (1, 4):
     mesh = sharding.make_mesh(n)
     state = sharding.put_replicated(TrainState.create(params, opt, jax.random.PRNGKey(1)), mesh)
@@ -66,5 +66,8 @@ def test_one_vs_four_fake_devices_same_loss_and_params(tmp_path):
     # update differences, so params agree to 1% of one step's lr (1e-2), not to machine epsilon
     for k in keys:
         np.testing.assert_allclose(r["p1/" + k], r["p4/" + k], rtol=1e-4, atol=1e-4, err_msg=k)
-    # the steps really trained: params moved away from init (lr 1e-2), compare across devices is meaningful
-    assert max(float(np.abs(r["p1/" + k]).max()) for k in keys) > 0
+    # the steps really trained: params moved away from init (two steps of lr 1e-2: Adam moves each updated
+    # entry by about the lr), so the 1-vs-4 comparison above compares trained params, not two copies of init
+    moved = {k: float(np.abs(r["p1/" + k] - r["p0/" + k]).max()) for k in keys}
+    assert max(moved.values()) > 5e-3, moved
+    assert sum(v > 1e-4 for v in moved.values()) > len(keys) // 2, moved

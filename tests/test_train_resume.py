@@ -1,5 +1,5 @@
-"""Checkpoints in the training stage: save -> restore -> continue equals an uninterrupted run;
-a mismatched config or corrupt checkpoint is refused with a clear error. (Fine-tuning from the
+"""Checkpoints in the training stage: save -> restore -> continue equals an uninterrupted run, with the same or
+other compute options; a mismatched model config or corrupt checkpoint is refused with a clear error. (Fine-tuning from the
 pretrained weights is checked on the end-to-end run's checkpoints, tests/test_train_e2e.py.)"""
 import os
 import sys
@@ -14,7 +14,7 @@ from train.synthetic import write_synthetic_shards
 from train.trainer import load_policy, train_stage
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_train_tiny import TINY  # noqa: E402
+from tiny import TINY  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +42,16 @@ def test_resume_equals_uninterrupted_and_refuses_mismatch(demos, tmp_path):
         np.testing.assert_allclose(pa[k], pb[k], rtol=1e-6, atol=1e-7, err_msg=k)
     first = _params_at(b, 2)
     assert any(not np.allclose(first[k], pb[k]) for k in pb)  # steps 3-4 really ran after the resume
+
+    # how the model is computed is no part of the checkpoint: a run resumes with other compute options
+    c = str(tmp_path / "c")
+    train_stage(c, cfg, tcfg, ds, mesh, until=2, progress=False)
+    other_compute = policy.Compute(unroll_steps=True, expert_attention="dot_product")
+    train_stage(c, cfg, tcfg, ds, mesh, progress=False, compute=other_compute)
+    resumed = load_policy(c)
+    assert resumed.meta["step"] == 4 and resumed.compute == other_compute
+    for k, v in checkpoint.flatten(resumed.params).items():
+        np.testing.assert_allclose(v, pa[k], rtol=1e-4, atol=1e-4, err_msg=k)  # the same run, other kernels
 
     # the same folder with another model config is refused, naming the field
     other = policy.make_config("sim_small", "Ex3", **{**TINY, "expert_width": 48})

@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from atvla_jax import config as model_config
+from envs_mjx.env import ACTION_DIM, GRIP_DIMS  # the robot's layout (the model's `proprio="grip"` reads the same)
 from train.normalization import denormalize
 
-ACTION_DIM = 14  # = envs_mjx.env.ACTION_DIM (restated: importing envs_mjx would load MuJoCo in training)
-GRIP_DIMS = model_config.GRIP_DIMS  # the model's (the state encoder's `proprio="grip"` reads the same dims)
 POSE_MASK = np.ones(ACTION_DIM, np.float32)
 POSE_MASK[list(GRIP_DIMS)] = 0.0
 

@@ -17,10 +17,11 @@ from train.trainer import load_policy
 
 
 def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: str, *, touch=None,
-                    progress: bool = True, video: int = 0) -> list[dict]:
+                    progress: bool = True, video: int = 0, video_view: str = "auto") -> list[dict]:
     """Evaluate every checkpoint of `paths` on every task of `tasks`; print and write the table to `out`.
 
-    `video` N > 0: also write N episode videos per task and model to `out/videos` (train/video.py). The summary
+    `video` N > 0: also write N episode videos per task and model to `out/videos` (train/video.py; `video_view`:
+    the backend of their third-person panel, auto | raycast | mujoco | off). The summary
     figure (success per sub-stage with CIs, per model; train/eval_figure.py) goes to `out/summary.png`."""
     policies = [(p, load_policy(p)) for p in paths]
     evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({lp.cfg.variant})", "path": p,
@@ -38,7 +39,8 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
             index = tasks_lib.task_id(task) if ecfg.demo_seed is not None else ti
             if video > 0:
                 from train.video import write_videos
-                files = write_videos(env, lp, ecfg, task, index, e["label"], video, os.path.join(out, "videos"))
+                files = write_videos(env, lp, ecfg, task, index, e["label"], video, os.path.join(out, "videos"),
+                                     video_view)
                 print(f"[eval] videos: {', '.join(files)}")
             # finished (model, task) parts are kept, so a run cut off by a time limit resumes
             tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, ti,
@@ -49,7 +51,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                 bar.update(len(modes) * ecfg.episodes)
                 continue
             t0 = time.perf_counter()
-            rollout = make_rollout(env, lp.cfg, ecfg, lp.stats)
+            rollout = make_rollout(env, lp.cfg, ecfg, lp.stats, compute=lp.compute)
             e["tasks"][task] = evaluate_task(rollout, lp.params, env, index, ecfg, modes, progress=bar)
             timings[f"{task}/{e['label']}"] = round(time.perf_counter() - t0, 1)
             os.makedirs(os.path.dirname(part), exist_ok=True)

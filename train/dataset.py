@@ -23,8 +23,8 @@ import numpy as np
 
 from train.action_space import to_relative
 from train.normalization import NormStats, compute_stats, normalize
+from train.policy import TACTILE_FORMATS
 
-TACTILE_FORMATS = ("force6d", "marker2d", "vt_image")
 UINT8_FIELDS = ("images", "vt_image")
 INSPECTION_FIELDS = ("offset", "ratio", "episode", "frame")
 
@@ -48,12 +48,15 @@ def chunk_indices(fast_t: np.ndarray, length: np.ndarray, chunk: int):
 class DemoDataset:
     """The episodes of the selected tasks, held in host memory (only the fields the model reads)."""
 
-    def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", with_images: bool = True,
-                 relative_chunk: int = 0, privileged: bool = False, episodes: int | None = None):
+    def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", relative_chunk: int = 0,
+                 privileged: bool = False, episodes: int | None = None,
+                 extra_fields: tuple[str, ...] = (), select=None):
         """`relative_chunk` H > 0: `self.stats` for relative actions (`train.action_space`), over every valid
         frame's H-step chunk; 0: absolute actions. `privileged`: also read obs["privileged"] (the simulator's
         object pose, a diagnostic model input; demos written before it existed lack it). `episodes`: keep only the
-        first N episodes of each task (N = None: all), e.g. 16 for the "memorize" rung."""
+        first N episodes of each task (N = None: all), e.g. 16 for the "memorize" rung. `extra_fields`: more shard
+        fields to hold (e.g. "stage"); `select(dataset)` -> (data, length): a cut of the episodes made before the
+        stats (e.g. the contact phase of `train.contact_phase`)."""
         with open(os.path.join(root, "manifest.json")) as f:
             self.manifest = json.load(f)
         self.root = root
@@ -65,9 +68,10 @@ class DemoDataset:
         if tactile_format is not None and tactile_format not in TACTILE_FORMATS:
             raise ValueError(f"unknown tactile format {tactile_format!r}; choose from {TACTILE_FORMATS}")
         self.tactile_format = tactile_format
-        fields = ["state", "action", "contact", "instruction", "task_id"] + (["images"] if with_images else [])
+        fields = ["state", "action", "contact", "instruction", "task_id", "images"]
         fields += [tactile_format] if tactile_format else []
         fields += ["privileged"] if privileged else []
+        fields += [f for f in extra_fields if f not in fields]
         if privileged and "privileged" not in self.manifest.get("fields", {}):
             raise ValueError(f"{root} has no 'privileged' field (demos generated before it existed): generate them again")
         parts = {k: [] for k in fields}
@@ -85,6 +89,8 @@ class DemoDataset:
         self.data = {k: np.concatenate(v) for k, v in parts.items()}
         self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
         self.dropped = self._drop_nonfinite()
+        if select is not None:
+            self.data, self.length = select(self)
         if episodes is not None:
             if episodes < 1:
                 raise ValueError(f"episodes={episodes}: expected >= 1 per task (or None for all)")

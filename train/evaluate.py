@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx.rollout import Controller, run_episode
 from train import policy
 from train.action_space import decode
 from train.normalization import NormStats, normalize
@@ -59,14 +60,17 @@ def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
     return {"with": 1.0, "zeros": 0.0, "dropout": 1.0 - ecfg.dropout_p}
 
 
-def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, record: bool = False):
+def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, record: bool = False,
+                 compute: policy.Compute = policy.COMPUTE):
     """jit(params, keys [B], reset_keys [B], keep_prob) -> (reached [B, n_stages] bool, diagnostics {name: [B]}).
 
-    `record`: a third output, per control step {images, force6d, contact, gate_prob, gate_on, stage, slow_refresh}
-    `[B, T, ...]` (what `train.video` draws).
+    `record`: a third output, per control step {images, force6d, contact, gate_prob, gate_on, stage, slow_refresh,
+    qpos} `[B, T, ...]` (what `train.video` draws; qpos for its third-person render). `compute`: how the policy
+    runs (`config.Compute`).
 
-    The normalization stats enter as traced arguments, not constants, so two models of one config compile to
-    the same program (one compile per task and config, reused through the persistent compilation cache)."""
+    The episode is `envs_mjx.rollout.run_episode` with the policy as its controller (`policy_controller`). The
+    normalization stats enter as traced arguments, not constants, so two models of one config compile to the
+    same program (one compile per task and config, reused through the persistent compilation cache)."""
     horizon = ecfg.horizon or env.horizon
     n_exec = max(1, min(ecfg.exec_steps, cfg.chunk))
     ticks = max(1, horizon // n_exec)
@@ -84,46 +88,50 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             inputs["tactile"] = {fmt: (obs["tactile"][fmt] * keep)[None]}
         return inputs
 
-    def episode(params, arrays, key, k_reset, keep_prob):
-        stats = NormStats(**arrays, relative_actions=relative)
-        s = env.reset(k_reset)
-        cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: policy.slow_stream(params, slow_inputs(s.obs), cfg)))
-        diag0 = {"gate_on": 0.0, "contact": 0.0, "gate_agrees": 0.0, "slow_calls": 0.0}
-        diag0 = {k: jnp.zeros((), jnp.float32) for k in diag0}
+    def policy_controller(params, stats, key, keep_prob) -> Controller:
+        """The policy as the episode's controller: each tick a fresh chunk from the fast stream (on a SlowCache
+        refreshed by the schedule), of which the first `n_exec` actions run."""
+        def slow(s):
+            return policy.slow_stream(params, slow_inputs(s.obs), cfg, compute)
 
-        def tick(carry, _):
-            s, cache, since, gate_on, reached, diag, key = carry
+        def init(s):  # (cache, fast calls it has served, gate on at the last tick, key)
+            cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: slow(s)))
+            return cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key
+
+        def act(carry, s):
+            cache, since, gate_on, key = carry
             key, k_fast, k_drop = jax.random.split(key, 3)
             refresh = jnp.logical_or(~gate_on, since >= ratio)
-            cache = jax.lax.cond(refresh, lambda: policy.slow_stream(params, slow_inputs(s.obs), cfg), lambda: cache)
+            cache = jax.lax.cond(refresh, lambda: slow(s), lambda: cache)
             since = jnp.where(refresh, 1, since + 1)
             keep = (jax.random.uniform(k_drop) < keep_prob).astype(jnp.float32)
-            actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep, stats), k_fast, cfg)
+            actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep, stats), k_fast, cfg, compute)
             chunk = decode(actions[0], s.obs["state"], stats)  # [H, 14] absolute targets
             gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
-            diag = {**diag, "slow_calls": diag["slow_calls"] + refresh}
+            info = {"gate_prob": prob[0], "gate_on": gate_on, "slow_refresh": refresh}
+            return chunk[:n_exec], (cache, since, gate_on, key), info
 
-            def control_step(inner, action):
-                s, reached, diag = inner
-                s = env.step(s, action)
-                contact = s.obs["contact"] > 0.5
-                diag = {**diag, "gate_on": diag["gate_on"] + gate_on, "contact": diag["contact"] + contact,
-                        "gate_agrees": diag["gate_agrees"] + (gate_on == contact)}
-                rec = None if not record else {
-                    "images": s.obs["images"], "force6d": s.obs["tactile"]["force6d"], "contact": s.obs["contact"],
-                    "gate_prob": prob[0], "gate_on": gate_on, "stage": s.stage, "slow_refresh": refresh}
-                return (s, reached | s.success, diag), rec
+        return Controller(init, act)
 
-            (s, reached, diag), rec = jax.lax.scan(control_step, (s, reached, diag), chunk[:n_exec])
-            return (s, cache, since, gate_on, reached, diag, key), rec
+    def frame(s, action, nxt, info):
+        out = {"gate_on": info["gate_on"], "in_contact": nxt.obs["contact"] > 0.5, "slow_refresh": info["slow_refresh"]}
+        if record:
+            out["video"] = {"images": nxt.obs["images"], "force6d": nxt.obs["tactile"]["force6d"],
+                            "contact": nxt.obs["contact"], "gate_prob": info["gate_prob"], "gate_on": info["gate_on"],
+                            "stage": nxt.stage, "slow_refresh": info["slow_refresh"], "qpos": nxt.data.qpos}
+        return out
 
-        carry = (s, cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), s.success, diag0, key)
-        (s, _, _, _, reached, diag, _), recs = jax.lax.scan(tick, carry, None, length=ticks)
+    def episode(params, arrays, key, k_reset, keep_prob):
+        stats = NormStats(**arrays, relative_actions=relative)
+        s, frames = run_episode(env, policy_controller(params, stats, key, keep_prob), k_reset, ticks, frame)
+        gate_on, contact = frames["gate_on"], frames["in_contact"]
         steps = float(ticks * n_exec)
-        diag = {k: v / (ticks if k == "slow_calls" else steps) for k, v in diag.items()}
-        if record:  # [ticks, n_exec, ...] -> [T, ...]
-            return reached, diag, jax.tree.map(lambda x: x.reshape(ticks * n_exec, *x.shape[2:]), recs)
-        return reached, diag
+        diag = {"gate_on": gate_on.sum().astype(jnp.float32) / steps,
+                "contact": contact.sum().astype(jnp.float32) / steps,
+                "gate_agrees": (gate_on == contact).sum().astype(jnp.float32) / steps,
+                "slow_calls": frames["slow_refresh"][::n_exec].sum().astype(jnp.float32) / ticks}
+        reached = s.success  # sticky: every sub-stage the episode ever reached
+        return (reached, diag, frames["video"]) if record else (reached, diag)
 
     relative = stats.relative_actions
     arrays = {k: jnp.asarray(v) for k, v in stats._asdict().items() if k != "relative_actions" and v is not None}

@@ -37,6 +37,13 @@ def _rel(a, b) -> jax.Array:
     return jnp.linalg.norm((a - b).ravel()) / jnp.maximum(jnp.linalg.norm(b.ravel()), 1e-12)
 
 
+def _cache_change(swapped, own) -> jax.Array:
+    """Mean relative change of the cache's float leaves (a SlowCache: keys and values; a baseline's: its own)."""
+    pairs = [(a, b) for a, b in zip(jax.tree.leaves(swapped), jax.tree.leaves(own))
+             if jnp.issubdtype(a.dtype, jnp.floating)]
+    return sum(_rel(a, b) for a, b in pairs) / len(pairs)
+
+
 def _pos_mm(delta_norm: jax.Array, stats: NormStats) -> jax.Array:
     """Normalized chunk differences `[B, H, 14]` -> mean gripper-position distance in mm (per arm, then mean)."""
     d = delta_norm[..., POS_DIMS] * jnp.asarray(stats.action_std)[POS_DIMS]  # metres (relative or absolute alike)
@@ -57,11 +64,11 @@ def _measure(params, batch, key, cfg, stats):
     slow, fast = batch["slow"], batch["fast"]
     swapped = {**slow, "images": jnp.roll(slow["images"], 1, axis=0)}
     k1, k2 = jax.random.split(key)
-    cache = policy.model.slow_stream(params, slow, cfg)
-    cache_sw = policy.model.slow_stream(params, swapped, cfg)
-    own, _ = policy.model.fast_stream(params, cache, fast, k1, cfg)
-    sw, _ = policy.model.fast_stream(params, cache_sw, fast, k1, cfg)
-    re, _ = policy.model.fast_stream(params, cache, fast, k2, cfg)
+    cache = policy.slow_stream(params, slow, cfg)
+    cache_sw = policy.slow_stream(params, swapped, cfg)
+    own, _ = policy.fast_stream(params, cache, fast, k1, cfg)
+    sw, _ = policy.fast_stream(params, cache_sw, fast, k1, cfg)
+    re, _ = policy.fast_stream(params, cache, fast, k2, cfg)
     target = batch["actions"]
     probe = {}
     if "privileged_probe" in params and "aux_privileged" in batch:  # how well the slow tokens locate the object
@@ -72,7 +79,7 @@ def _measure(params, batch, key, cfg, stats):
         "noise_mm": _pos_mm(own - re, stats),
         "target_mm": _pos_mm(target - jnp.roll(target, 1, axis=0), stats),
         "error_mm": _pos_mm(own - target, stats),
-        "cache_change": 0.5 * (_rel(cache_sw.keys, cache.keys) + _rel(cache_sw.values, cache.values)),
+        "cache_change": _cache_change(cache_sw, cache),
         "image_change": _rel(swapped["images"], slow["images"]),
     }
 

@@ -17,7 +17,9 @@ import os
 import sys
 import time
 
-ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")
+from atvla_jax.config import TACTILE_FORMATS  # the model's list (a constant: no JAX is imported for it)
+from envs_mjx.tasks import TASK_NAMES as ALL_TASKS  # the registry's list of the tasks
+
 STAGES = ("all", "demos", "pretrain", "finetune", "eval")
 # the pretrained vanilla VLA the repo ships (checkpoints/README.md), found from the repo root whatever the cwd
 SHIPPED_NAME = "checkpoints/vanilla_sim_small"
@@ -41,6 +43,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="override model config fields, e.g. --set expert_layers=2 chunk=8")
+    g.add_argument("--compute", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="how training computes the model (atvla_jax.config.Compute), e.g. --compute dtype=bfloat16 "
+                        "unroll_steps=true; no part of the checkpoint: a run resumes with other options")
     g.add_argument("--compile-cache", default=os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache"),
                    help="persistent XLA compilation cache folder ('' = off; default: %(default)s)")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -58,7 +63,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--lr", type=float, default=None)
     g.add_argument("--variant", nargs="+", default=["Ex3"],
                    help="fine-tune variant(s) of the paper's Table 3: Ex0 (vanilla) .. Ex7 (default: Ex3)")
-    g.add_argument("--format", default=None, choices=["force6d", "marker2d", "vt_image"],
+    g.add_argument("--format", default=None, choices=TACTILE_FORMATS,
                    help="tactile format; picks the variant with the same components and this format (Ex3 -> Ex5/Ex7)")
     g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
     g.add_argument("--train-slow", action="store_true", help="fine-tune the slow stream too (default: frozen)")
@@ -112,6 +117,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--video", type=int, default=0, metavar="N",
                    help="also write N episode videos per task and model to RUN/eval/videos (train/video.py; one more "
                         "compile per task and model)")
+    g.add_argument("--video-view", default="auto", choices=["auto", "raycast", "mujoco", "off"],
+                   help="the videos' third-person panel (envs_mjx/third_person.py): our ray caster (any machine), "
+                        "MuJoCo's GL renderer, or auto = MuJoCo when MUJOCO_GL is egl/osmesa/glfw and works (default)")
     return validate(p.parse_args(argv), p)
 
 
@@ -157,6 +165,10 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
             policy.with_overrides(policy.make_config(args.config, variant, args.format), args.set)
     except ValueError as e:
         p.error(f"--set: {e}")
+    try:
+        compute_of(args)
+    except SystemExit as e:
+        p.error(str(e))
     _validate_paths(args, p)
     training = [s for s in ("pretrain", "finetune") if args.stage in ("all", s)]
     if training:
@@ -267,6 +279,15 @@ def with_set(args, build):
         raise SystemExit(f"--set: {e}") from e
 
 
+def compute_of(args):
+    """The `config.Compute` of --compute (a bad field or value exits naming it)."""
+    from train import policy
+    try:
+        return policy.with_overrides(policy.COMPUTE, args.compute)
+    except ValueError as e:
+        raise SystemExit(f"--compute: {e}") from e
+
+
 def _image_size(args) -> int:
     return model_config(args, "Ex0").image_size
 
@@ -328,7 +349,7 @@ def stage_pretrain(args, mesh) -> str:
         init = load_policy(args.init)
         print(f"[pretrain] warm start from {args.init} (step {init.meta.get('step')}, {init.weights} weights)")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
-                max_seconds=max_seconds(args), grounding=grounding, init_from=init)
+                max_seconds=max_seconds(args), grounding=grounding, init_from=init, compute=compute_of(args))
     return out
 
 
@@ -365,7 +386,7 @@ def stage_finetune(args, mesh) -> list[str]:
               f"{'dual-stream' if cfg.dual_stream else '1:1'}) from {init.meta.get('step')} pretrain steps, "
               f"{tcfg.steps} steps x {tcfg.batch_size}, slow stream {'frozen' if tcfg.freeze_slow else 'trained'} -> {out}")
         train_stage(out, cfg, tcfg, dataset, mesh, init_from=init, progress=not args.no_progress,
-                    desc=f"finetune {cfg.variant}", max_seconds=max_seconds(args))
+                    desc=f"finetune {cfg.variant}", max_seconds=max_seconds(args), compute=compute_of(args))
         outs.append(out)
     return outs
 
@@ -386,7 +407,7 @@ def stage_eval(args, models: list[str] | None = None) -> list[dict]:
     paths = [os.path.join(args.run, m) if os.path.exists(os.path.join(args.run, m)) else m for m in models]
     ecfg = eval_config(args)
     return evaluate_models(paths, args.eval_tasks, ecfg, os.path.join(args.run, "eval"), touch=args.touch,
-                           progress=not args.no_progress, video=args.video)
+                           progress=not args.no_progress, video=args.video, video_view=args.video_view)
 
 
 def setup_jax(args) -> None:

@@ -6,6 +6,7 @@ weights (new tactile/gate leaves stay fresh), and the trainable mask of a frozen
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import numpy as np
@@ -16,12 +17,15 @@ from atvla_jax import policy as model
 from train.checkpoint import flatten
 
 Config = model_config_lib.Config
+Compute = model_config_lib.Compute
+COMPUTE = model_config_lib.COMPUTE
 VARIANTS = model_config_lib.VARIANTS
 TACTILE_FORMATS = model_config_lib.TACTILE_FORMATS
 SLOW_PREFIX = "slow/"  # params["slow"]: vision tower, text embedding, backbone (the VLM stand-in)
+FIXED_PREFIX = "fixed/"  # params["fixed"]: constants fitted to data, never trained
 
-__all__ = ["Config", "VARIANTS", "TACTILE_FORMATS", "make_config", "resolve_variant", "config_to_json",
-           "init_params", "loss", "slow_stream", "fast_stream", "init_from_pretrained", "trainable_mask"]
+__all__ = ["Config", "Compute", "VARIANTS", "TACTILE_FORMATS", "make_config", "resolve_variant", "config_to_json",
+           "init_params", "loss", "slow_stream", "fast_stream", "init_from_pretrained", "trainable_mask", "model_of"]
 
 
 def resolve_variant(variant: str, tactile_format: str | None = None) -> str:
@@ -46,16 +50,21 @@ def make_config(name: str, variant: str = "Ex3", tactile_format: str | None = No
 _BOOLS = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
 
 
-def with_overrides(cfg: Config, items) -> Config:
-    """`cfg` with "field=value" overrides, each value parsed as the field's type (a bad one names the field)."""
+def with_overrides(cfg, items):
+    """`cfg` (a `Config` or a `Compute`) with "field=value" overrides, each value parsed as the field's type (a bad
+    one names the field)."""
     types = {f.name: type(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    what = "model config" if isinstance(cfg, Config) else "compute"
+    compute_fields = {f.name for f in dataclasses.fields(Compute)} | set(model_config_lib.LEGACY_COMPUTE)
     over = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"{item!r}: expected FIELD=VALUE")
         if name not in types:
-            raise ValueError(f"{item}: no model config field {name!r}")
+            hint = " (how the model is computed: a compute option, config.Compute)" if (
+                isinstance(cfg, Config) and name in compute_fields) else ""
+            raise ValueError(f"{item}: no {what} field {name!r}{hint}")
         kind = types[name]
         if kind is bool:
             if value.lower() not in _BOOLS:
@@ -74,7 +83,10 @@ def config_to_json(cfg: Config) -> dict:
 
 
 def config_from_json(d: dict) -> Config:
-    """The model config of a checkpoint's JSON (ValueError naming an unknown or out-of-range field)."""
+    """The model config of a checkpoint's JSON (ValueError naming an unknown or out-of-range field). A checkpoint
+    from before `Compute` holds the compute options among these fields: they are not the model's and are left out
+    (`compute_of_checkpoint` reads them)."""
+    d, _ = _split(d)
     fields = {f.name for f in dataclasses.fields(Config)}
     unknown = sorted(set(d) - fields)
     if unknown:
@@ -85,27 +97,60 @@ def config_from_json(d: dict) -> Config:
         raise ValueError(f"model_config: {e}") from e
 
 
-_init_jit = jax.jit(model.init, static_argnums=1)  # one compiled init (eager init dispatches ~1000 tiny ops)
+def compute_to_json(compute: Compute) -> dict:
+    return dataclasses.asdict(compute)
+
+
+def compute_of_checkpoint(extra: dict) -> Compute:
+    """The compute options a checkpoint was trained with: `extra["compute"]`, or for a checkpoint from before
+    `Compute` those its model config held (none: the default). A record of how it ran, never a requirement."""
+    if "compute" in extra:
+        try:
+            return Compute(**extra["compute"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"compute: {e}") from e
+    return _split(extra.get("model_config", {}))[1]
+
+
+def _split(model_config: dict) -> tuple[dict, Compute]:
+    try:
+        return model_config_lib.split_legacy(model_config)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"model_config: {e}") from e
+
+
+def model_of(cfg: Config):
+    """The module that computes `cfg`: `atvla_jax.policy`, or a tactile baseline's (`atvla_jax.baselines`, for the
+    variants of `config.BASELINES`); each has `init`, `loss`, `slow_stream` and `fast_stream`."""
+    if cfg.is_baseline:
+        from atvla_jax import baselines
+        return baselines.module(cfg.variant)
+    return model
+
+
+@functools.lru_cache(maxsize=None)
+def _init_jit(module):
+    return jax.jit(module.init, static_argnums=1)  # one compiled init (eager init dispatches ~1000 tiny ops)
 
 
 def init_params(key, cfg: Config) -> dict:
     """Random f32 params of `cfg` (a nested dict)."""
-    return _init_jit(key, cfg)
+    return _init_jit(model_of(cfg))(key, cfg)
 
 
-def loss(params, batch, key, cfg: Config):
+def loss(params, batch, key, cfg: Config, compute: Compute = COMPUTE):
     """(scalar loss, metrics dict) of the model on a training batch (docs/interfaces.md)."""
-    return model.loss(params, batch, key, cfg)
+    return model_of(cfg).loss(params, batch, key, cfg, compute=compute)
 
 
-def slow_stream(params, obs_slow, cfg: Config):
-    """SlowCache of `{"images": [B, 3, H, W, 3], "instruction": [B, L]}`."""
-    return model.slow_stream(params, obs_slow, cfg)
+def slow_stream(params, obs_slow, cfg: Config, compute: Compute = COMPUTE):
+    """SlowCache (a baseline: its own cache) of `{"images": [B, 3, H, W, 3], "instruction": [B, L]}`."""
+    return model_of(cfg).slow_stream(params, obs_slow, cfg, compute=compute)
 
 
-def fast_stream(params, cache, obs_fast, key, cfg: Config):
+def fast_stream(params, cache, obs_fast, key, cfg: Config, compute: Compute = COMPUTE):
     """(actions [B, H, 14] normalized, gate_prob [B]) from state + touch and a SlowCache."""
-    return model.fast_stream(params, cache, obs_fast, key, cfg)
+    return model_of(cfg).fast_stream(params, cache, obs_fast, key, cfg, compute=compute)
 
 
 def init_from_pretrained(key, cfg: Config, pretrained) -> tuple[dict, dict]:
@@ -128,8 +173,9 @@ def init_from_pretrained(key, cfg: Config, pretrained) -> tuple[dict, dict]:
 
 
 def trainable_mask(params, freeze_slow: bool):
-    """Pytree of Python bools like `params`: False under params["slow"] when `freeze_slow`."""
+    """Pytree of Python bools like `params`: False under params["slow"] when `freeze_slow`, and always under
+    params["fixed"] (constants fitted to data, e.g. the RDP baseline's PCA)."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(params)
-    flags = [not (freeze_slow and jax.tree_util.keystr(p, simple=True, separator="/").startswith(SLOW_PREFIX))
-             for p, _ in flat]
+    names = [jax.tree_util.keystr(p, simple=True, separator="/") for p, _ in flat]
+    flags = [not (n.startswith(FIXED_PREFIX) or (freeze_slow and n.startswith(SLOW_PREFIX))) for n in names]
     return jax.tree.unflatten(treedef, flags)

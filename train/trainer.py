@@ -6,8 +6,9 @@ Run-folder layout of a stage `OUT/`:
                    at every checkpoint the image-swap test (`swap_image_mm`, `swap_noise_mm`, ...:
                    train/image_sensitivity.py) on a fixed batch of demo frames
   ckpt/step_N/     arrays.npz + meta.json (checkpoint.py); meta.extra holds model_config, train_config,
-                   norm_stats, tokenizer, tasks. With `ema_decay` > 0 the npz also holds `ema/...`, the
-                   weight average (train/ema.py), which `load_policy` returns by default.
+                   compute (how the run computed: a record, not checked on resume), norm_stats, tokenizer, tasks.
+                   With `ema_decay` > 0 the npz also holds `ema/...`, the weight average (train/ema.py),
+                   which `load_policy` returns by default.
 """
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ class LoadedPolicy:
     stats: NormStats
     meta: dict
     weights: str = "params"  # which leaves `params` holds: "ema" (the weight average) or "params" (the raw ones)
+    compute: policy.Compute = policy.COMPUTE  # how the checkpoint's run computed (`policy.compute_of_checkpoint`)
 
 
 def _math_fields(train_config: dict) -> dict:
@@ -86,17 +88,18 @@ def load_policy(path: str, weights: str = "auto") -> LoadedPolicy:
         raise checkpoint.CheckpointError(f"checkpoint {path} has no weight EMA (trained with ema_decay 0)")
     params, meta = checkpoint.restore(path, template, prefix=weights)
     return LoadedPolicy(params=params, cfg=cfg, stats=NormStats.from_json(meta["extra"]["norm_stats"]), meta=meta,
-                        weights=weights)
+                        weights=weights, compute=policy.compute_of_checkpoint(meta["extra"]))
 
 
 def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDataset, mesh, *,
-                init_from: LoadedPolicy | None = None, stats: NormStats | None = None,
-                until: int | None = None, progress: bool = True, desc: str = "train",
-                max_seconds: float | None = None, grounding=None) -> tuple[TrainState, NormStats]:
+                init_from: LoadedPolicy | None = None, until: int | None = None, progress: bool = True,
+                desc: str = "train", max_seconds: float | None = None, grounding=None,
+                compute: policy.Compute = policy.COMPUTE) -> tuple[TrainState, NormStats]:
     """Train `cfg` on `dataset` for `tcfg.steps` (resuming from `out/ckpt` when present).
 
     `init_from`: pretrained weights copied into every matching leaf (new tactile/gate leaves fresh) and
-    its normalization stats reused; `load_policy` gives the init checkpoint's EMA when it has one.
+    its normalization stats reused (else the dataset's); `load_policy` gives the init checkpoint's EMA when it
+    has one. `compute`: how the loss is computed (`config.Compute`); a run resumes with any other.
     `grounding`: a `train.grounding.GroundingSource` whose scenes join every batch (`tcfg.grounding_batch` of
     them) for the privileged probe's co-training. `until` stops early after that step (the schedule stays
     tcfg.steps); so does `max_seconds` of training wall time (then the checkpoint is saved and a later call with the same arguments resumes). A non-finite loss stops
@@ -104,7 +107,7 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     """
     sharding.check_batch_size(tcfg.batch_size, mesh)
     os.makedirs(out, exist_ok=True)
-    stats = stats or (init_from.stats if init_from is not None else dataset.stats)
+    stats = init_from.stats if init_from is not None else dataset.stats
     key = jax.random.PRNGKey(tcfg.seed)
     k_init, k_state = jax.random.split(key)
     if init_from is not None:
@@ -115,13 +118,15 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     optimizer = adamw(tcfg.adamw(), trainable)
     state = TrainState.create(params, optimizer, k_state, ema=tcfg.ema_decay > 0)
     extra = {"model_config": policy.config_to_json(cfg), "train_config": dataclasses.asdict(tcfg),
-             "norm_stats": stats.to_json(), "tokenizer": dataset.manifest.get("tokenizer", {}),
-             "tasks": dataset.tasks, "stage_names": dataset.manifest.get("stage_names", {})}
+             "compute": policy.compute_to_json(compute), "norm_stats": stats.to_json(),
+             "tokenizer": dataset.manifest.get("tokenizer", {}), "tasks": dataset.tasks,
+             "stage_names": dataset.manifest.get("stage_names", {})}
     ckpt_dir = os.path.join(out, "ckpt")
     last = checkpoint.latest(ckpt_dir)
     if last is not None:
         meta = checkpoint.read_meta(last)
-        checkpoint.check_extra(meta, "model_config", extra["model_config"], last,  # fields added since: defaults
+        # the model must match (fields added since: defaults; compute options are no part of it)
+        checkpoint.check_extra(meta, "model_config", extra["model_config"], last,
                                got=policy.config_to_json(policy.config_from_json(meta["extra"]["model_config"])))
         checkpoint.check_extra(meta, "train_config", _math_fields(extra["train_config"]), last,
                                got=_math_fields(_with_defaults(meta["extra"].get("train_config", {}))))
@@ -143,7 +148,7 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     state = sharding.put_replicated(state, mesh)
     if start >= stop:
         return state, stats
-    step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg), optimizer, mesh, trainable,
+    step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg, compute=compute), optimizer, mesh, trainable,
                               augment=tcfg.augment(), ema_decay=tcfg.ema_decay)
     if tcfg.grounding_batch and (grounding is None or not cfg.aux_privileged):
         raise ValueError(f"grounding_batch={tcfg.grounding_batch} needs a scenes source and a model with the "
@@ -156,18 +161,18 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
             batch["grounding"] = grounding.sample(rng, tcfg.grounding_batch, stats)
         return batch
     batches = prefetch(make_batch, range(start, stop), lambda b: sharding.put_batch(b, mesh))
-    probe = probe_batch(dataset, SWAP_FRAMES, cfg, stats) if "images" in dataset.data else None
+    probe = probe_batch(dataset, SWAP_FRAMES, cfg, stats)
     with JsonlWriter(os.path.join(out, "metrics.jsonl")) as writer:
         def save(st):
             checkpoint.save(ckpt_dir, int(st.step), st, extra)
-            if probe is not None:  # the image-swap test beside the loss, at every checkpoint
-                swap = image_sensitivity(st.ema if st.ema is not None else st.params, probe, jax.random.PRNGKey(0),
-                                         cfg, stats)
-                writer.write(int(st.step) - 1, {f"swap_{k}": v for k, v in swap.items()})
-                if progress:
-                    print(f"[{desc}] step {int(st.step)}: actions move {swap['image_mm']:.1f} mm when the images are "
-                          f"swapped ({swap['noise_mm']:.1f} mm for new noise, demo chunks differ by "
-                          f"{swap['target_mm']:.1f} mm)", flush=True)
+            # the image-swap test beside the loss, at every checkpoint
+            swap = image_sensitivity(st.ema if st.ema is not None else st.params, probe, jax.random.PRNGKey(0),
+                                     cfg, stats)
+            writer.write(int(st.step) - 1, {f"swap_{k}": v for k, v in swap.items()})
+            if progress:
+                print(f"[{desc}] step {int(st.step)}: actions move {swap['image_mm']:.1f} mm when the images are "
+                      f"swapped ({swap['noise_mm']:.1f} mm for new noise, demo chunks differ by "
+                      f"{swap['target_mm']:.1f} mm)", flush=True)
 
         try:
             state = run_loop(state, step_fn, batches, start=start, total_steps=stop, writer=writer,

@@ -14,6 +14,9 @@ defaults to N / 128 clamped to [16, 64]. Triton wants power-of-2 blocks, so S (r
 block_n and block_k must be powers of 2 >= 16 and divide their dims. `shift`, `scale` and `gate` are
 vectors shared by the batch (one flow time per Euler step, as in the fast stream). On CPU the kernels
 run in Pallas' interpreter (for the equivalence tests); on GPU they compile through Triton.
+
+`modulated_op` and `residual_op` are the two kernels behind the interface of `dit_block.DenseOps` (the
+modulation vectors `[1, K]` of one flow time), which is how `dit_block` runs them in its one body.
 """
 from __future__ import annotations
 
@@ -167,3 +170,21 @@ def residual_dense(res: jax.Array, y: jax.Array, gate: jax.Array, w: jax.Array, 
         out_shape=jax.ShapeDtypeStruct((bsz, s, n), res.dtype), grid=(bsz, n // block_n),
         in_specs=[out, rows, vec_n, weight, vec_n], out_specs=out, interpret=interpret_mode(), compiler_params=TRITON,
         name=kernel_name("residual_dense", s, k, n, block_n, block_k))(res, y, gate, w, b)
+
+
+def _shared(v: jax.Array, what: str) -> jax.Array:
+    """A modulation vector `[1, K]` (one flow time for the batch) as the kernels' `[K]`."""
+    if v.shape[0] != 1:
+        raise ValueError(f"expert_dense='pallas' needs one flow time for the batch ({what} {v.shape}); training "
+                         "samples a time per sample: train with expert_dense='jnp'")
+    return v[0]
+
+
+def modulated_op(x, shift, scale, w, b=None, activation=None):
+    """`dit_block.DenseOps.modulated` as `modulated_dense`: shift and scale `[1, K]`."""
+    return modulated_dense(x, _shared(shift, "shift"), _shared(scale, "scale"), w, b, activation)
+
+
+def residual_op(res, y, gate, w, b=None):
+    """`dit_block.DenseOps.residual` as `residual_dense`: gate `[1, N]`."""
+    return residual_dense(res, y, _shared(gate, "gate"), w, b)

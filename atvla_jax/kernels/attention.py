@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from atvla_jax.fused_dense import TRITON, block_slice, check_block, dot, interpret_mode, pow2_block
+from atvla_jax.kernels.dense import TRITON, block_slice, check_block, dot, interpret_mode, pow2_block
 
 BLOCK_T = 64
 MASKED = -1e30  # a masked key's bias: finite, so a block with no attended key gives no inf - inf
@@ -60,17 +60,17 @@ def _attention_kernel(q_ref, k_ref, v_ref, bias_ref, o_ref, *, block_t: int):
 
 def kernel_name(s: int, t: int, hq: int, hkv: int, dh: int, block_t: int) -> str:
     """The kernel's name in profiles: S queries x T keys, heads, head dim and key block."""
-    return f"fused_attention_{s}x{t}_h{hq}_kv{hkv}_d{dh}_t{block_t}"
+    return f"pallas_attention_{s}x{t}_h{hq}_kv{hkv}_d{dh}_t{block_t}"
 
 
 @functools.partial(jax.jit, static_argnames=("block_t",))
-def fused_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *, block_t: int = BLOCK_T) -> jax.Array:
+def pallas_attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, *, block_t: int = BLOCK_T) -> jax.Array:
     """Softmax attention: q `[B, S, Hq, Dh]`, token-major k and v `[B, T, Hkv, Dh]`, bias `[B, T]` (f32,
     added to the logits; every row needs one finite entry) -> `[B, S, Hq * Dh]` in q's dtype."""
     b, s, hq, dh = q.shape
     t, hkv = k.shape[1], k.shape[2]
     if k.shape != (b, t, hkv, dh) or v.shape != k.shape or bias.shape != (b, t) or hq % hkv:
-        raise ValueError(f"fused_attention: q {q.shape}, k {k.shape}, v {v.shape}, bias {bias.shape}")
+        raise ValueError(f"pallas_attention: q {q.shape}, k {k.shape}, v {v.shape}, bias {bias.shape}")
     block_t = min(block_t, t)
     check_block("query rows S", s, s, "S")
     check_block("head dim", dh, dh, "Dh")

@@ -1,14 +1,16 @@
 """Where the fast stream's time goes: timed variants of one config's `fast_stream`, in one process.
 
-    python -m atvla_jax.fast_stream_study [--config go1] [--device gpu] [--dtype bf16] [--iters 100] [--json PATH]
+    python -m atvla_jax.bench.fast_stream_study [--config go1] [--device gpu] [--dtype bf16] [--iters 100] [--json PATH]
 
-Every variant compiles the same `policy.fast_stream_jit` with other static settings or XLA options and is
-timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_ready`, rotating inputs):
+Every variant compiles the same `policy.fast_stream_jit` with another `config.Compute`, a smaller model or XLA
+options and is timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_ready`, rotating
+inputs):
 
 - the Euler loop as `fori_loop` or unrolled (`unroll_steps`);
-- the expert's attention as our einsum kernel or one fused `jax.nn.dot_product_attention` ("cudnn" on GPU);
-- on GPU, the expert's dense sub-layers as the fused Pallas kernels of `fused_dense` (`expert_kernels`)
-  and its attention as the Pallas kernel of `fused_attention` (`attention_impl="pallas"`);
+- the expert's attention as our einsum or one `jax.nn.dot_product_attention` call (`expert_attention`
+  "dot_product", or "cudnn" on GPU);
+- on GPU, the expert's dense sub-layers as the Pallas kernels of `kernels.dense` (`expert_dense="pallas"`)
+  and its attention as the Pallas kernel of `kernels.attention` (`expert_attention="pallas"`);
 - XLA:GPU command buffers (CUDA graphs) also over while loops and conditionals, and for graphs of any size;
   with them, GEMMs by cuBLAS instead of XLA's Triton emitter (M = 1 + H rows is a skinny GEMM);
 - 1 flow step and half the expert layers, so the per-step and per-layer costs can be read off.
@@ -16,7 +18,7 @@ timed like serve_bench (p50 over `--iters` calls after warm-up, `block_until_rea
 The SlowCache is random with the config's shape (the slow stream is not part of this study). For each
 variant the kernel launches per call are counted from the optimized HLO (fusions, library calls and copies;
 a while body counts once per trip). With `--profile N` each variant's N calls are also traced with
-`jax.profiler` and summarised (`trace_summary`: kernels per call, device busy time, the kinds of kernel).
+`jax.profiler` and summarised (`bench.trace_summary`: kernels per call, device busy time, the kinds of kernel).
 Prints a table; writes JSON.
 """
 from __future__ import annotations
@@ -78,43 +80,53 @@ def count_launches(hlo_text: str) -> int:
 
 
 def variants(device: str, cfg):
-    """(name, config overrides, XLA compiler options) of every timed variant on this device."""
+    """(name, overrides of `config.Compute` or of the model config, XLA compiler options) of every timed variant
+    on this device."""
     out = [("baseline: fori_loop, einsum attention", {}, {})]
     if device == "gpu":  # most informative first: a time box that cuts the study short keeps these
         graphs = {"xla_gpu_enable_command_buffer": COMMAND_BUFFER_ALL, "xla_gpu_graph_min_graph_size": 1}
-        pallas = {"unroll_steps": True, "expert_kernels": "pallas"}
-        all_pallas = {**pallas, "attention_impl": "pallas"}
+        pallas = {"unroll_steps": True, "expert_dense": "pallas"}
+        all_pallas = {**pallas, "expert_attention": "pallas"}
         out += [
             ("unrolled + CUDA graphs", {"unroll_steps": True}, graphs),
             ("unrolled + Pallas dense + Pallas attention", all_pallas, {}),
             ("unrolled + Pallas dense + Pallas attn + graphs", all_pallas, graphs),
-            ("unrolled + Pallas dense + cuDNN + graphs", {**pallas, "attention_impl": "cudnn"}, graphs),
+            ("unrolled + Pallas dense + cuDNN + graphs", {**pallas, "expert_attention": "cudnn"}, graphs),
             ("unrolled Euler steps", {"unroll_steps": True}, {}),
             ("fori_loop + CUDA graphs incl. while", {}, graphs),
             ("unrolled + Pallas dense", pallas, {}),
             ("unrolled + CUDA graphs, cuBLAS GEMMs", {"unroll_steps": True},
              {**graphs, "xla_gpu_enable_triton_gemm": False}),
-            ("unrolled + cuDNN fused attention", {"unroll_steps": True, "attention_impl": "cudnn"}, {}),
-            ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "attention_impl": "cudnn"}, graphs),
+            ("unrolled + cuDNN attention", {"unroll_steps": True, "expert_attention": "cudnn"}, {}),
+            ("unrolled + cuDNN + CUDA graphs", {"unroll_steps": True, "expert_attention": "cudnn"}, graphs),
         ]
     else:
         out += [("unrolled Euler steps", {"unroll_steps": True}, {}),
-                ("unrolled + XLA fused attention", {"unroll_steps": True, "attention_impl": "xla"}, {})]
+                ("unrolled + dot_product attention", {"unroll_steps": True, "expert_attention": "dot_product"}, {})]
     out += [("1 flow step (unrolled)", {"unroll_steps": True, "flow_steps": 1}, {}),
             (f"{cfg.expert_layers // 2} expert layers (unrolled)",
              {"unroll_steps": True, "expert_layers": cfg.expert_layers // 2}, {})]
     return out
 
 
+def split_overrides(overrides: dict) -> tuple[dict, dict]:
+    """A variant's overrides -> (the model config's, `config.Compute`'s)."""
+    from atvla_jax.config import Compute
+    compute = {f.name for f in dataclasses.fields(Compute)}
+    return ({k: v for k, v in overrides.items() if k not in compute},
+            {k: v for k, v in overrides.items() if k in compute})
+
+
 def serve_bench_args(overrides: dict, options: dict) -> list[str] | None:
     """The `serve_bench` arguments that run a variant's settings (None when it changes the model's shape)."""
-    if set(overrides) - {"unroll_steps", "attention_impl", "expert_kernels"}:
+    model, compute = split_overrides(overrides)
+    if model or "dtype" in compute:
         return None
-    out = ["--unroll-steps"] if overrides.get("unroll_steps") else []
-    if "attention_impl" in overrides:
-        out += ["--attention-impl", overrides["attention_impl"]]
-    if "expert_kernels" in overrides:
-        out += ["--expert-kernels", overrides["expert_kernels"]]
+    out = ["--unroll-steps"] if compute.get("unroll_steps") else []
+    if "expert_attention" in compute:
+        out += ["--attention-impl", compute["expert_attention"]]
+    if "expert_dense" in compute:
+        out += ["--expert-kernels", compute["expert_dense"]]
     if options:
         flag = lambda v: str(v).lower() if isinstance(v, bool) else v  # noqa: E731  (XLA_FLAGS spells true/false)
         out += ["--xla-flags", " ".join(f"--{k}={flag(v)}" for k, v in options.items())]
@@ -136,13 +148,14 @@ def run(args):
     import numpy as np
 
     from atvla_jax import config, observations, policy
-    from atvla_jax.serve_bench import measure_bandwidth, peak_memory, percentiles, random_obs, time_calls, tree_bytes
+    from atvla_jax.bench.timing import measure_bandwidth, peak_memory, percentiles, random_obs, time_calls, tree_bytes
+    from atvla_jax.bench.trace_summary import format_summary
     from atvla_jax.slow_cache import SlowCache
-    from atvla_jax.trace_summary import format_summary
 
     device = jax.devices()[0]
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
-    cfg = config.get(args.config, variant=args.variant, dtype=dtype)
+    cfg = config.get(args.config, variant=args.variant)
+    compute = config.Compute(dtype=dtype)
     print(f"[fast_stream_study] {cfg.name} {cfg.variant} on {device.platform}:{device.device_kind}, "
           f"jax {jax.__version__}, {dtype}, batch {args.batch}", flush=True)
     # Only the fast-stream parts are used: a 1-layer slow stream keeps the host-side init short.
@@ -168,7 +181,8 @@ def run(args):
               "complete": False, "rows": []}
     rows = result["rows"]
     for name, overrides, options in variants(args.device, cfg):
-        vcfg = dataclasses.replace(cfg, **overrides)
+        model_over, compute_over = split_overrides(overrides)
+        vcfg, vcompute = dataclasses.replace(cfg, **model_over), dataclasses.replace(compute, **compute_over)
         p = params
         if vcfg.expert_layers != cfg.expert_layers:
             p = {**params, "expert": {**params["expert"], "blocks": params["expert"]["blocks"][:vcfg.expert_layers]}}
@@ -177,7 +191,7 @@ def run(args):
                "serve_bench_args": serve_bench_args(overrides, options)}
         try:
             t0 = time.perf_counter()
-            compiled = policy.fast_stream_jit.lower(p, cs[0], fast_in[0], keys[0], cfg=vcfg).compile(
+            compiled = policy.fast_stream_jit.lower(p, cs[0], fast_in[0], keys[0], cfg=vcfg, compute=vcompute).compile(
                 compiler_options=options or None)
             row["compile_s"] = time.perf_counter() - t0
             try:
@@ -230,7 +244,7 @@ def profile_calls(compiled, sets, calls: int) -> dict:
     """Trace `calls` calls of `compiled` (rotating over `sets`) and summarise the device kernels."""
     import jax
 
-    from atvla_jax.trace_summary import record, summarize
+    from atvla_jax.bench.trace_summary import record, summarize
 
     def run():
         for i in range(calls):
@@ -249,7 +263,7 @@ def _write(path: str, result: dict):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m atvla_jax.fast_stream_study", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m atvla_jax.bench.fast_stream_study", description=__doc__.splitlines()[0])
     p.add_argument("--config", default="go1")
     p.add_argument("--variant", default="Ex3")
     p.add_argument("--device", choices=("cpu", "gpu"), default="gpu")

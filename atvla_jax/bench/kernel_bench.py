@@ -1,6 +1,6 @@
 """The fast stream's Pallas kernels alone, at one config's shapes, over their block sizes, against XLA.
 
-    python -m atvla_jax.kernel_bench [--config go1] [--device gpu] [--dtype bf16] [--calls 20] [--json PATH]
+    python -m atvla_jax.bench.kernel_bench [--config go1] [--device gpu] [--dtype bf16] [--calls 20] [--json PATH]
 
 A DiT block at serving batch has five distinct dense shapes (S = the expert's tokens padded to a power of
 2): the modulated q/k/v, the modulated cross-attention query, the residual attention output (self and
@@ -9,13 +9,13 @@ tokens, cross over the padded SlowCache). For each shape and each block size tha
 the kernel is checked against its jnp definition (max abs error, f32 reference) and timed:
 
 - GPU: device time per call, from one `jax.profiler` trace of all candidates (each kernel's name carries
-  its shape and blocks, `fused_dense.kernel_name`), and separately the jnp definition compiled by XLA
+  its shape and blocks, `kernels.dense.kernel_name`), and separately the jnp definition compiled by XLA
   (device busy time of its kernels per call, one trace per shape);
 - CPU: wall p50 per call. Pallas runs in its interpreter there: a smoke test of this tool, not a speed.
 
 Dense rows also give the weight-read bandwidth (bytes of w / device time): at batch 1 these layers are
 bandwidth-bound, so GB/s against the card's copy rate says how far each tiling is from its floor, and the
-fastest tiling per shape is what `fused_dense`'s defaults should be. Prints a table per shape; writes JSON.
+fastest tiling per shape is what `kernels.dense`'s defaults should be. Prints a table per shape; writes JSON.
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ class Shape:
 
 def block_shapes(cfg) -> list[Shape]:
     """The distinct kernel shapes of one DiT block of `cfg` at batch 1."""
-    from atvla_jax.fused_dense import pow2_block
+    from atvla_jax.kernels.dense import pow2_block
     s, d, dh = pow2_block(1 + cfg.chunk), cfg.expert_width, cfg.expert_head_dim
     hq, hkv = cfg.expert_heads, cfg.expert_kv_heads
     mlp = int(d * cfg.expert_mlp_ratio)
@@ -64,7 +64,7 @@ def block_shapes(cfg) -> list[Shape]:
 
 def candidates(shape: Shape) -> list[dict]:
     """The block sizes to try for `shape` (those Triton's power-of-2 rule allows)."""
-    from atvla_jax.fused_dense import pow2_block
+    from atvla_jax.kernels.dense import pow2_block
     if shape.kind == "attention":
         return [{"block_t": t} for t in BLOCK_T if t <= pow2_block(shape.t)]
     return [{"block_n": n, "block_k": k} for n, k in itertools.product(BLOCK_N, BLOCK_K)
@@ -88,12 +88,12 @@ def make_inputs(shape: Shape, dtype, seed: int = 0) -> dict:
 
 def kernel_fn(shape: Shape, blocks: dict):
     """The Pallas kernel of `shape` with `blocks`, as a function of `make_inputs`' dict."""
-    from atvla_jax import fused_attention as fa
-    from atvla_jax import fused_dense as fd
+    from atvla_jax.kernels import attention as fa
+    from atvla_jax.kernels import dense as fd
     if shape.kind == "attention":
         def attention(a):
             t = fa.padded_length(shape.t, blocks["block_t"])
-            return fa.fused_attention(a["q"], fa.pad_keys(a["k"], t), fa.pad_keys(a["v"], t),
+            return fa.pallas_attention(a["q"], fa.pad_keys(a["k"], t), fa.pad_keys(a["v"], t),
                                       fa.key_bias(a["mask"], t), block_t=blocks["block_t"])
         return attention
     if shape.kind == "residual":
@@ -103,7 +103,7 @@ def kernel_fn(shape: Shape, blocks: dict):
 
 
 def reference_fn(shape: Shape):
-    """The jnp definition of `shape`'s kernel (what XLA runs on the `expert_kernels="xla"` path)."""
+    """The jnp definition of `shape`'s kernel (what XLA runs with `Compute(expert_dense="jnp")`)."""
     import jax
 
     from atvla_jax.attention import attend, head_major
@@ -128,8 +128,8 @@ def weight_bytes(shape: Shape, itemsize: int) -> int:
 
 def profile_name(shape: Shape, blocks: dict) -> str:
     """The name the Pallas kernel of `shape` with `blocks` has in a profile."""
-    from atvla_jax import fused_attention as fa
-    from atvla_jax import fused_dense as fd
+    from atvla_jax.kernels import attention as fa
+    from atvla_jax.kernels import dense as fd
     if shape.kind == "attention":
         t = fa.padded_length(shape.t, blocks["block_t"])
         return fa.kernel_name(shape.s, t, shape.heads, shape.kv_heads, shape.head_dim, min(blocks["block_t"], t))
@@ -141,7 +141,7 @@ def device_us_by_name(trace: str, calls: int) -> dict[str, float]:
     """Mean device us per call of each kernel name in the `trace` file (empty on CPU)."""
     import collections
 
-    from atvla_jax.trace_summary import device_events, load_events
+    from atvla_jax.bench.trace_summary import device_events, load_events
     total = collections.defaultdict(float)
     for _, dur, name in device_events(load_events(trace), "Stream"):
         total[name] += dur
@@ -152,7 +152,7 @@ def traced(fn, calls: int) -> dict[str, float]:
     """Run `fn()` `calls` times (block_until_ready) under `jax.profiler`; `device_us_by_name` of the trace."""
     import jax
 
-    from atvla_jax.trace_summary import record
+    from atvla_jax.bench.trace_summary import record
 
     def run():
         for _ in range(calls):
@@ -167,11 +167,11 @@ def run(args) -> dict:
     import numpy as np
 
     from atvla_jax import config
-    from atvla_jax.serve_bench import time_calls
+    from atvla_jax.bench.timing import time_calls
 
     device = jax.devices()[0]
     dtype = jnp.dtype({"bf16": "bfloat16", "f32": "float32"}[args.dtype])
-    cfg = config.get(args.config, dtype=dtype.name)
+    cfg = config.get(args.config)
     on_gpu = device.platform == "gpu"
     print(f"[kernel_bench] {cfg.name} on {device.platform}:{device.device_kind}, jax {jax.__version__}, {dtype.name}, "
           f"batch 1, {'device time from a profile' if on_gpu else 'wall time (Pallas interpreter: not a speed)'}",
@@ -187,7 +187,7 @@ def run(args) -> dict:
         entry = {**dataclasses.asdict(shape), "bytes": weight_bytes(shape, dtype.itemsize), "rows": []}
         compiled = []
         for blocks in ([None] + candidates(shape))[: None if args.max_candidates is None else args.max_candidates + 1]:
-            row = {"impl": "xla" if blocks is None else "pallas", "blocks": blocks or {}}
+            row = {"impl": "jnp" if blocks is None else "pallas", "blocks": blocks or {}}
             fn = jax.jit(reference_fn(shape) if blocks is None else kernel_fn(shape, blocks))
             try:
                 out = jax.block_until_ready(fn(inputs))
@@ -212,8 +212,8 @@ def run(args) -> dict:
 
 
 def _device_times(shape: Shape, compiled: list, inputs: dict, calls: int):
-    """Fill each row's `device_us`: the Pallas rows from one trace (told apart by kernel name), the XLA row
-    from its own (the busy time of all its kernels)."""
+    """Fill each row's `device_us`: the Pallas rows from one trace (told apart by kernel name), the jnp row
+    (XLA's kernels) from its own (the busy time of all its kernels)."""
     pallas = [(row, fn) for row, fn in compiled if row["impl"] == "pallas"]
     per_name = traced(lambda: [fn(inputs) for _, fn in pallas], calls) if pallas else {}
     for row, _ in pallas:
@@ -222,7 +222,7 @@ def _device_times(shape: Shape, compiled: list, inputs: dict, calls: int):
         if match:
             row["device_us"] = sum(match)
     for row, fn in compiled:
-        if row["impl"] == "xla":
+        if row["impl"] == "jnp":
             row["device_us"] = sum(traced(lambda: fn(inputs), calls).values())
 
 
@@ -247,7 +247,7 @@ def format_shape(entry: dict) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m atvla_jax.kernel_bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m atvla_jax.bench.kernel_bench", description=__doc__.splitlines()[0])
     p.add_argument("--config", default="go1")
     p.add_argument("--device", default="gpu", choices=("cpu", "gpu"))
     p.add_argument("--dtype", default="bf16", choices=("bf16", "f32"))

@@ -1,0 +1,69 @@
+"""Paired statistics (train/paired.py) on cases with known answers."""
+import math
+
+import numpy as np
+import pytest
+
+from train.paired import mcnemar_exact, paired_bootstrap_ci, paired_difference
+
+
+def test_mcnemar_exact_p_values_by_hand():
+    assert mcnemar_exact(0, 5) == pytest.approx(2 / 2**5)  # all five discordant pairs favour B: 2 * (1/2)^5
+    assert mcnemar_exact(1, 9) == pytest.approx(2 * (1 + 10) / 2**10)  # 2 * P(X <= 1), X ~ Bin(10, 1/2)
+    assert mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
+    assert mcnemar_exact(3, 3) == 1.0 and mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(0, 300) < 1e-80  # large counts stay exact, no overflow
+    with pytest.raises(ValueError):
+        mcnemar_exact(-1, 2)
+
+
+def test_mcnemar_matches_the_binomial_test():
+    stats = pytest.importorskip("scipy.stats")
+    for n10, n01 in [(2, 7), (10, 25), (40, 41), (0, 12)]:
+        assert mcnemar_exact(n10, n01) == pytest.approx(stats.binomtest(n10, n10 + n01, 0.5).pvalue, rel=1e-9)
+
+
+def test_bootstrap_of_identical_and_opposite_models_is_a_point():
+    a = np.random.default_rng(0).random(50) < 0.4
+    assert paired_bootstrap_ci(a, a, resamples=500) == (0.0, 0.0)
+    assert paired_bootstrap_ci(np.ones(30, bool), np.zeros(30, bool), resamples=500) == (1.0, 1.0)
+
+
+def test_bootstrap_interval_matches_the_normal_approximation():
+    # 400 episodes: A alone succeeds on 100, B alone on 20, both on 60: difference 0.2, per-episode variance 0.26
+    a = np.zeros(400, bool)
+    b = np.zeros(400, bool)
+    a[:100] = True
+    b[100:120] = True
+    a[120:180] = b[120:180] = True
+    lo, hi = paired_bootstrap_ci(a, b, resamples=20_000)
+    half = 1.959964 * math.sqrt(0.26 / 400)
+    assert lo == pytest.approx(0.2 - half, abs=0.006) and hi == pytest.approx(0.2 + half, abs=0.006)
+    # unpaired, the same rates would give a wider interval: pairing removes the shared 60 successes
+    assert hi - lo < 2 * 1.96 * math.sqrt(0.4 * 0.6 / 400 + 0.2 * 0.8 / 400)
+
+
+def test_paired_difference_record_and_seed_spread():
+    rng = np.random.default_rng(1)
+    n = 200
+    b = rng.random(n) < 0.5
+    a = np.stack([b.copy() for _ in range(3)])
+    for s, extra in enumerate((0, 20, 40)):  # seed s turns `extra` of B's failures into successes
+        a[s, np.flatnonzero(~b)[:extra]] = True
+    d = paired_difference(a, b, resamples=2000)
+    assert d["episodes"] == n and (d["seeds_a"], d["seeds_b"]) == (3, 1)
+    assert d["diff_per_seed"] == pytest.approx([0.0, 0.1, 0.2])
+    assert d["diff_seed_std"] == pytest.approx(0.1)
+    assert d["diff"] == pytest.approx(0.1) and d["a_only"] == 60 and d["b_only"] == 0
+    assert d["p_mcnemar"] == pytest.approx(2 / 2**60)
+    assert d["ci95"][0] <= 0.1 <= d["ci95"][1]
+    assert d["ci95"][0] <= 0.02  # the interval spans the seeds' spread, not only the episodes'
+    lo, hi = d["ci95_b"]
+    assert lo < d["rate_b"] < hi
+
+
+def test_unpaired_shapes_are_refused():
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_difference(np.ones(10, bool), np.ones(11, bool))
+    with pytest.raises(ValueError, match="seeds"):
+        paired_difference(np.ones((2, 10), bool), np.ones((3, 10), bool))

@@ -1,0 +1,86 @@
+"""Paired statistics for two models evaluated on the same episodes (same reset keys: `train.evaluate.episode_keys`).
+
+An outcome is a bool per episode (a sub-stage reached or not). With `a`, `b` `[N]` (or `[S, N]`: S training seeds of
+each model, every seed on the same N episodes):
+- `paired_bootstrap_ci(a, b)`: the 95% percentile interval of mean(a) - mean(b), resampling episodes with
+  replacement and keeping each episode's pair together (with seeds: seeds and episodes both resampled, a two-level
+  bootstrap, so the interval covers the spread between training runs too);
+- `mcnemar_exact(n10, n01)`: the two-sided exact McNemar test: under "A and B succeed equally often" the discordant
+  episodes split as Binomial(n10 + n01, 1/2);
+- `paired_difference(a, b)`: both, with the rates, their Wilson intervals and the discordant counts, as one record.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from train.wilson import wilson_interval
+
+RESAMPLES = 10_000
+
+
+def mcnemar_exact(n10: int, n01: int) -> float:
+    """Two-sided exact McNemar p-value of `n10` episodes won by A only and `n01` by B only (1.0 when none differ)."""
+    if n10 < 0 or n01 < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {n10}, {n01}")
+    n, k = n10 + n01, min(n10, n01)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1))  # exact integers: P(X <= k) = tail / 2^n
+    return min(1.0, 2 * tail / 2**n)
+
+
+def _as_runs(x) -> np.ndarray:
+    x = np.asarray(x)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"outcomes must be [N] or [seeds, N], got shape {x.shape}")
+    return x.astype(bool).reshape((1, -1) if x.ndim == 1 else x.shape)
+
+
+def _check_pair(a, b) -> tuple[np.ndarray, np.ndarray]:
+    a, b = _as_runs(a), _as_runs(b)
+    if a.shape[1] != b.shape[1] or a.shape[1] == 0:
+        raise ValueError(f"paired outcomes need the same episodes: shapes {a.shape} and {b.shape}")
+    if a.shape[0] != b.shape[0] and 1 not in (a.shape[0], b.shape[0]):
+        raise ValueError(f"seeds of A ({a.shape[0]}) and B ({b.shape[0]}) differ; pass one seed for either, or as many")
+    return a, b
+
+
+def paired_bootstrap_ci(a, b, resamples: int = RESAMPLES, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of mean(a) - mean(b) over paired resamples (episodes; and seeds when `[S, N]`)."""
+    a, b = _check_pair(a, b)
+    seeds = max(a.shape[0], b.shape[0])
+    a, b = np.broadcast_to(a, (seeds, a.shape[1])), np.broadcast_to(b, (seeds, b.shape[1]))
+    d = a.astype(np.float64) - b.astype(np.float64)  # [S, N]: the per-episode differences
+    rng = np.random.default_rng(seed)
+    n = d.shape[1]
+    out = np.empty(resamples)
+    for start in range(0, resamples, 1000):  # blocks bound the [R, S, N] index arrays
+        r = min(1000, resamples - start)
+        runs = rng.integers(seeds, size=(r, seeds)) if seeds > 1 else np.zeros((r, 1), np.int64)
+        episodes = rng.integers(n, size=(r, n))
+        out[start:start + r] = d[runs[:, :, None], episodes[:, None, :]].mean(axis=(1, 2))
+    alpha = (1.0 - level) / 2
+    lo, hi = np.quantile(out, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def paired_difference(a, b, resamples: int = RESAMPLES, seed: int = 0) -> dict:
+    """One record of the comparison of A with B on the same episodes: rates with Wilson 95% intervals (pooled over
+    seeds), the difference with its paired bootstrap 95% interval, the discordant counts (pooled over seeds) and
+    McNemar's exact p; with several seeds also each seed's difference and their std (the spread)."""
+    a, b = _check_pair(a, b)
+    seeds = max(a.shape[0], b.shape[0])
+    aa, bb = np.broadcast_to(a, (seeds, a.shape[1])), np.broadcast_to(b, (seeds, b.shape[1]))
+    n10, n01 = int(np.sum(aa & ~bb)), int(np.sum(~aa & bb))
+    lo, hi = paired_bootstrap_ci(a, b, resamples=resamples, seed=seed)
+    out = {"episodes": int(a.shape[1]), "seeds_a": int(a.shape[0]), "seeds_b": int(b.shape[0])}
+    for name, x in (("a", a), ("b", b)):
+        out[f"rate_{name}"] = float(x.mean())
+        out[f"ci95_{name}"] = list(wilson_interval(int(x.sum()), int(x.size)))
+    per_seed = (aa.mean(1) - bb.mean(1)).tolist()
+    out.update(diff=out["rate_a"] - out["rate_b"], ci95=[lo, hi], a_only=n10, b_only=n01,
+               p_mcnemar=mcnemar_exact(n10, n01), diff_per_seed=per_seed,
+               diff_seed_std=float(np.std(per_seed, ddof=1)) if seeds > 1 else None)
+    return out

@@ -1,0 +1,428 @@
+"""`python -m train.paper table1|table2|table3|fig3`: the paper's Tables 1-3 and Fig. 3 in simulation, one command each.
+
+    python -m train.paper table1 --run runs/paper --max-minutes 9   # train what is missing, evaluate, write the table
+    python -m train.paper table3 --plan                             # what is done and what is left; runs nothing
+    python -m train.paper table2 --write-only                       # rewrite the docs from the finished cells
+
+One command does, in order, skipping every piece already done (a run cut off by `--max-minutes` or a lease resumes
+with the same command; a training stage resumes from its checkpoint):
+  1. the demos of all six tasks (`train.main demos`) and the pretrained vanilla VLA (`train.main pretrain`, the
+     recipe), unless `--demos` / `--pretrained` name existing ones;
+  2. every model of the table's rows, per training seed (`--seeds` for the headline rows Ex0 and Ex3, the first seed
+     for the others): `train.main finetune --variant V --seed S` from the pretrained weights on the demos of every
+     task, into RUN/seed<S>/finetune_<V>; the baselines VTLA and RDP with `train.contact_phase.train_baseline` on the
+     contact phase of Table 1's tasks, into RUN/seed<S>/baseline_<V>;
+  3. every cell (row x task x seed): `--episodes` closed-loop episodes with the reset keys of
+     `train.evaluate.episode_keys(--eval-seed, task id)`, the same for every row and seed (paired), per-episode
+     sub-stage flags kept in RUN/cells/ (rows that share a model and a condition share the cell, across tables);
+     Fig. 3: the attention measure (`train.attention_mass`) on scripted frames, RUN/fig3/;
+  4. the table (`train.paper_report`): its section of docs/paper.md, docs/data/paper/<table>.{json,csv} and
+     docs/img/paper_<table>.png, with the paper's numbers (`train.paper_tables`) next to ours. Unfinished cells are
+     written as pending.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import shlex
+import sys
+import time
+
+from train.paper_tables import FIG3_MODELS, FIG3_TASKS, TABLES, Condition, Model
+
+TARGETS = ("table1", "table2", "table3", "fig3")
+ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")  # = train.main's
+MARGIN_S = 90.0  # seconds a training stage is given less than what is left: compile, save, the image-swap test
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One piece of work: "demos", "pretrain", "train" (a model and seed), "eval" (a cell), "fig3" (a model, a task)."""
+
+    kind: str
+    model: Model | None = None
+    seed: int = 0
+    task: str | None = None
+    condition: Condition | None = None
+
+    def describe(self) -> str:
+        if self.kind in ("demos", "pretrain"):
+            return self.kind
+        what = f"{self.kind} {self.model.name} seed {self.seed}"
+        if self.task:
+            what += f" on {self.task}"
+        if self.condition:
+            c = self.condition
+            what += f" ({c.start} start, touch {c.touch}" + (f", noise {c.sensor_noise:g} N" if c.sensor_noise else "") + ")"
+        return what
+
+
+def seeds_of(row, seeds) -> list[int]:
+    return list(seeds) if row.headline else list(seeds[:1])
+
+
+def plan(target: str, seeds) -> list[Job]:
+    """Every job of `target`, in the order they run: demos, pretraining, then per model and seed its training and its
+    cells (so a cut-off run leaves whole rows behind it)."""
+    jobs = [Job("demos"), Job("pretrain")]
+    per_model: dict[tuple[Model, int], list[Job]] = {}
+    if target == "fig3":
+        for model in FIG3_MODELS:
+            per_model[(model, seeds[0])] = [Job("fig3", model, seeds[0], task) for task in FIG3_TASKS]
+    else:
+        table = TABLES[target]
+        for row in table.rows:
+            if row.model is None:
+                continue
+            for seed in seeds_of(row, seeds):
+                cells = per_model.setdefault((row.model, seed), [])
+                cells += [j for j in (Job("eval", row.model, seed, task, row.condition) for task in table.tasks)
+                          if j not in cells]
+    for (model, seed), work in per_model.items():
+        jobs += [Job("train", model, seed)] + work
+    return jobs
+
+
+def execute(jobs: list[Job], runner, max_minutes: float | None = None, clock=time.monotonic, log=print) -> bool:
+    """Run the jobs `runner` has not done yet, in order; with `max_minutes`, start none that would not fit (training
+    stages get what is left and stop in time). Returns whether every job is done."""
+    start, longest_eval = clock(), 0.0
+    for job in jobs:
+        if runner.done(job):
+            continue
+        left = None if max_minutes is None else 60.0 * max_minutes - (clock() - start)
+        need = max(longest_eval, 60.0) if job.kind in ("eval", "fig3") else MARGIN_S + 60.0
+        if left is not None and left < need:
+            log(f"[paper] {left:.0f} s left, not enough for {job.describe()}: run the same command again to go on")
+            return False
+        log(f"[paper] {job.describe()}")
+        t0 = clock()
+        runner.run(job, left)
+        if job.kind in ("eval", "fig3"):
+            longest_eval = max(longest_eval, clock() - t0)
+        elif not runner.done(job):  # a training stage stopped at its time limit (it saved; it resumes next time)
+            log(f"[paper] {job.describe()} stopped at the time limit: run the same command again to go on")
+            return False
+    return True
+
+
+# ---- the real runner ----------------------------------------------------------------------------------------
+
+def _step_of(ckpt_path: str | None) -> int:
+    m = re.search(r"step_(\d+)$", ckpt_path or "")
+    return int(m.group(1)) if m else -1
+
+
+def training_done(folder: str, steps: int) -> bool:
+    """Whether the stage `folder` has a checkpoint at `steps` or later."""
+    from train import checkpoint
+    return _step_of(checkpoint.latest(os.path.join(folder, "ckpt"))) >= steps
+
+
+def condition_tag(c: Condition) -> str:
+    return f"{c.start}_{c.touch}" + (f"_noise{c.sensor_noise:g}" if c.sensor_noise else "")
+
+
+class Runner:
+    """Does the jobs for real: `train.main` stages, `train_baseline`, closed-loop episodes, the attention measure."""
+
+    def __init__(self, args):
+        from train.config import preset
+        self.args = args
+        self.run_dir = args.run
+        self.demos = args.demos or os.path.join(args.run, "demos")
+        self.pretrained = args.pretrained or os.path.join(args.run, "pretrain")
+        self.steps = {"pretrain": args.pretrain_steps or preset(args.config, "pretrain").steps,
+                      "finetune": args.finetune_steps or preset(args.config, "finetune").steps,
+                      "baseline": args.baseline_steps or preset(args.config, "pretrain").steps}
+        self._rollouts: dict = {}
+
+    # where things are
+    def stage_dir(self, model: Model, seed: int) -> str:
+        return os.path.join(self.run_dir, f"seed{seed}", model.name)
+
+    def checkpoint_id(self, model: Model, seed: int) -> dict | None:
+        """{"step", "sha256"} of the stage's latest checkpoint (None before it has one)."""
+        from train import checkpoint
+        path = checkpoint.latest(os.path.join(self.stage_dir(model, seed), "ckpt"))
+        if path is None:
+            return None
+        meta = checkpoint.read_meta(path)
+        return {"step": int(meta["step"]), "sha256": meta["sha256"]}
+
+    def eval_settings(self) -> dict:
+        a = self.args
+        return {"episodes": a.episodes, "eval_seed": a.eval_seed, "horizon": a.horizon, "exec_steps": a.exec_steps}
+
+    def result_path(self, job: Job) -> str | None:
+        """RUN/cells/<model>_s<seed>_<task>_<condition>_<hash>.json (RUN/fig3/... for fig3); the hash covers the
+        checkpoint and the evaluation settings, so a retrained model or other settings make a new cell."""
+        ident = self.checkpoint_id(job.model, job.seed)
+        if ident is None:
+            return None
+        settings = self.eval_settings() if job.kind == "eval" else {
+            "episodes": self.args.fig3_episodes, "every": self.args.fig3_every, "eval_seed": self.args.eval_seed}
+        key = {"model": job.model.name, "seed": job.seed, "task": job.task, **ident, **settings,
+               "condition": None if job.condition is None else dataclasses.asdict(job.condition)}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+        tag = f"_{condition_tag(job.condition)}" if job.condition else ""
+        folder = "cells" if job.kind == "eval" else "fig3"
+        return os.path.join(self.run_dir, folder, f"{job.model.name}_s{job.seed}_{job.task}{tag}_{digest}.json")
+
+    def done(self, job: Job) -> bool:
+        if job.kind == "demos":
+            return os.path.isfile(os.path.join(self.demos, "manifest.json"))
+        if job.kind == "pretrain":
+            return bool(self.args.pretrained) or training_done(self.pretrained, self.steps["pretrain"])
+        if job.kind == "train":
+            return training_done(self.stage_dir(job.model, job.seed), self.steps[job.model.kind])
+        path = self.result_path(job)
+        return path is not None and os.path.isfile(path)
+
+    def load(self, job: Job) -> dict | None:
+        path = self.result_path(job)
+        if path is None or not os.path.isfile(path):
+            return None
+        with open(path) as f:
+            return json.load(f)
+
+    # doing things
+    def run(self, job: Job, seconds_left: float | None) -> None:
+        {"demos": self._demos, "pretrain": self._pretrain, "train": self._train, "eval": self._eval,
+         "fig3": self._fig3}[job.kind](job, seconds_left)
+
+    def _main(self, argv: list[str], seconds_left: float | None) -> None:
+        from train import main as train_main
+        a = self.args
+        argv = argv + ["--config", a.config, "--compile-cache", a.compile_cache]
+        if seconds_left is not None:
+            argv += ["--max-minutes", f"{max(1.0, (seconds_left - MARGIN_S) / 60.0):.2f}"]
+        argv += ["--no-progress"] if a.no_progress else []
+        train_main.main(argv + shlex.split(a.train_args))
+
+    def _demos(self, job, seconds_left):
+        if self.args.demos:
+            raise SystemExit(f"--demos {self.args.demos}: no manifest.json there")
+        from train import main as train_main
+        train_main.main(["demos", "--run", self.run_dir, "--config", self.args.config, "--tasks", *ALL_TASKS,
+                         "--demo-episodes", str(self.args.demo_episodes), "--seed", "0"])
+
+    def _pretrain(self, job, seconds_left):
+        self._main(["pretrain", "--run", self.run_dir, "--demos", self.demos, "--tasks", *self.demo_tasks(),
+                    "--seed", "0", "--steps", str(self.steps["pretrain"])] + self._batch(), seconds_left)
+
+    def _batch(self) -> list[str]:
+        return ["--batch", str(self.args.batch)] if self.args.batch else []
+
+    def demo_tasks(self) -> list[str]:
+        with open(os.path.join(self.demos, "manifest.json")) as f:
+            return list(json.load(f)["tasks"])
+
+    def _train(self, job, seconds_left):
+        if job.model.kind == "finetune":  # on the demos of every task there
+            self._main(["finetune", "--run", os.path.join(self.run_dir, f"seed{job.seed}"), "--demos", self.demos,
+                        "--tasks", *self.demo_tasks(), "--init", self.pretrained, "--variant", job.model.variant,
+                        "--seed", str(job.seed), "--steps", str(self.steps["finetune"])] + self._batch(), seconds_left)
+            return
+        from train import sharding
+        from train.config import preset
+        from train.contact_phase import train_baseline
+        from train.main import setup_jax
+        from train.trainer import load_policy
+        setup_jax(self.args)
+        over = {"steps": self.steps["baseline"], "seed": job.seed, **({"batch_size": self.args.batch}
+                                                                     if self.args.batch else {})}
+        tcfg = preset(self.args.config, "pretrain", **over)
+        train_baseline(self.stage_dir(job.model, job.seed), job.model.variant, load_policy(self.pretrained),
+                       self.demos, TABLES["table1"].tasks, tcfg, sharding.make_mesh(0), progress=not self.args.no_progress,
+                       max_seconds=None if seconds_left is None else max(60.0, seconds_left - MARGIN_S))
+
+    def _env(self, task: str, image_size: int, condition: Condition):
+        import envs_mjx
+        from envs_mjx.tactile import SensorConfig
+        from train.contact_phase import GraspedStart
+        env = envs_mjx.make(task, image_size=image_size, sensor=SensorConfig(noise_std=condition.sensor_noise))
+        return GraspedStart(env) if condition.start == "grasped" else env
+
+    def _eval(self, job, seconds_left):
+        import jax
+        import jax.numpy as jnp
+        import numpy as np
+        import envs_mjx.tasks as tasks_lib
+        from train.evaluate import EvalConfig, episode_keys, make_rollout, touch_modes
+        from train.main import setup_jax
+        from train.trainer import load_policy
+        setup_jax(self.args)
+        a, t0 = self.args, time.perf_counter()
+        lp = load_policy(self.stage_dir(job.model, job.seed))
+        ecfg = EvalConfig(episodes=a.episodes, batch=min(a.eval_batch, a.episodes), horizon=a.horizon,
+                          exec_steps=a.exec_steps, seed=a.eval_seed)
+        modes = touch_modes(lp.cfg, ecfg)
+        if job.condition.touch not in modes:
+            raise ValueError(f"{job.describe()}: touch {job.condition.touch!r} is not a mode of {lp.cfg.variant} "
+                             f"({sorted(modes)})")
+        env = self._env(job.task, lp.cfg.image_size, job.condition)
+        key = (lp.cfg, job.task, job.condition.start, job.condition.sensor_noise, json.dumps(lp.stats.to_json()))
+        if key not in self._rollouts:  # one compile serves every seed and touch mode of a config and task
+            self._rollouts[key] = make_rollout(env, lp.cfg, ecfg, lp.stats)
+        rollout = self._rollouts[key]
+        reached, diags = [], []
+        for keys, resets in episode_keys(ecfg.seed, tasks_lib.task_id(job.task), ecfg.episodes, ecfg.batch):
+            r, d = jax.device_get(rollout(lp.params, keys, resets, jnp.float32(modes[job.condition.touch])))
+            reached.append(np.asarray(r))
+            diags.append(d)
+        reached = np.concatenate(reached)[: ecfg.episodes]
+        diag = {k: float(np.mean(np.concatenate([np.asarray(d[k]) for d in diags])[: ecfg.episodes])) for k in diags[0]}
+        self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
+                          "condition": dataclasses.asdict(job.condition), "train_step": lp.meta["step"],
+                          "stage_names": list(env.stage_names), "reached": reached.astype(int).tolist(),
+                          "diag": diag, "seconds": round(time.perf_counter() - t0, 1), **self.eval_settings()})
+
+    def _fig3(self, job, seconds_left):
+        import jax
+        import numpy as np
+        from envs_mjx import scene as scene_lib
+        from train import attention_mass
+        from train.main import setup_jax
+        from train.trainer import load_policy
+        setup_jax(self.args)
+        a = self.args
+        lp = load_policy(self.stage_dir(job.model, job.seed))
+        env = self._env(job.task, lp.cfg.image_size, Condition())
+        cache = os.path.join(self.run_dir, "fig3", f"frames_{job.task}_{lp.cfg.image_size}px_{a.fig3_episodes}ep_"
+                                                   f"every{a.fig3_every}_seed{a.eval_seed}.npz")
+        if os.path.exists(cache):
+            with np.load(cache) as z:
+                frames = dict(z)
+        else:
+            frames = attention_mass.scripted_frames(env, a.eval_seed, a.fig3_episodes, a.fig3_every)
+            os.makedirs(os.path.dirname(cache), exist_ok=True)
+            np.savez(cache, **frames)
+        out = attention_mass.measure(lp, frames, "left_grasp" in env.stage_names, scene_lib.CAMERA_NAMES,
+                                     jax.random.PRNGKey(a.eval_seed))
+        self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
+                          "train_step": lp.meta["step"], **out})
+
+    def _write(self, job: Job, record: dict) -> None:
+        path = self.result_path(job)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(record, f)
+        os.replace(tmp, path)  # a cell is there whole or not at all
+
+
+# ---- the tables ---------------------------------------------------------------------------------------------
+
+def collect_cells(table, runner, seeds) -> dict:
+    """{(row key, task): [record per seed]} of the rows whose every planned seed is evaluated on that task."""
+    cells = {}
+    for row in table.rows:
+        if row.model is None:
+            continue
+        for task in table.tasks:
+            records = [runner.load(Job("eval", row.model, s, task, row.condition)) for s in seeds_of(row, seeds)]
+            if all(r is not None for r in records):
+                cells[(row.key, task)] = records
+    return cells
+
+
+def meta_of(args, runner) -> dict:
+    return {"config": args.config, "episodes": args.episodes, "training seeds of the headline rows": list(args.seeds),
+            "eval seed": args.eval_seed, "exec_steps": args.exec_steps,
+            "horizon": args.horizon or "the task's", "fine-tune steps": runner.steps["finetune"],
+            "baseline steps": runner.steps["baseline"], "pretrained": runner.pretrained,
+            "demos": runner.demos}
+
+
+def write(target: str, args, runner, command: str) -> dict:
+    from train import paper_report
+    if target == "fig3":
+        results = {}
+        for model in FIG3_MODELS:
+            for task in FIG3_TASKS:
+                r = runner.load(Job("fig3", model, args.seeds[0], task))
+                if r is not None:
+                    results[(model.variant, task)] = r
+        meta = {"config": args.config, "scripted episodes per task": args.fig3_episodes,
+                "every n-th control step": args.fig3_every, "eval seed": args.eval_seed, "seed": args.seeds[0]}
+        record = paper_report.fig3_aggregate(results, meta)
+        return paper_report.write_fig3(record, results, args.doc, args.data, args.img, command)
+    table = TABLES[target]
+    record = paper_report.aggregate(table, collect_cells(table, runner, args.seeds), meta_of(args, runner))
+    return paper_report.write_table(record, args.doc, args.data, args.img, command)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m train.paper", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("target", choices=TARGETS)
+    p.add_argument("--run", default="runs/paper", help="run folder (default: %(default)s)")
+    p.add_argument("--config", default="sim", help="model config (default: %(default)s)")
+    p.add_argument("--pretrained", default=None, help="an existing pretrained vanilla VLA (default: RUN/pretrain, "
+                                                       "trained here if missing)")
+    p.add_argument("--demos", default=None, help="an existing demo folder of all six tasks (default: RUN/demos)")
+    p.add_argument("--demo-episodes", type=int, default=256, help="demos per task when made here")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds of the headline rows")
+    p.add_argument("--pretrain-steps", type=int, default=None)
+    p.add_argument("--finetune-steps", type=int, default=None)
+    p.add_argument("--baseline-steps", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None, help="global batch of every training stage (default: preset)")
+    p.add_argument("--train-args", default="", help="more train.main flags for pretrain and fine-tune, one string "
+                                                    "(e.g. \"--ema 0.999 --aug-shift 2\")")
+    p.add_argument("--episodes", type=int, default=200, help="closed-loop episodes per cell and seed")
+    p.add_argument("--eval-batch", type=int, default=100, help="episodes per jitted rollout call")
+    p.add_argument("--eval-seed", type=int, default=1000, help="seed of the episodes (the same for every row)")
+    p.add_argument("--exec-steps", type=int, default=4, help="actions executed per chunk (train.main's default)")
+    p.add_argument("--horizon", type=int, default=0, help="control steps per episode (0 = the task's)")
+    p.add_argument("--fig3-episodes", type=int, default=16, help="scripted episodes per task for Fig. 3's frames")
+    p.add_argument("--fig3-every", type=int, default=4, help="Fig. 3 takes every n-th control step")
+    p.add_argument("--max-minutes", type=float, default=None, help="start no work that would not end within M "
+                   "minutes (training stages stop and save in time); the same command resumes")
+    p.add_argument("--plan", action="store_true", help="print what is done and what is left; run nothing")
+    p.add_argument("--write-only", action="store_true", help="write the docs from the finished cells; run nothing")
+    p.add_argument("--doc", default="docs/paper.md")
+    p.add_argument("--data", default="docs/data/paper")
+    p.add_argument("--img", default="docs/img")
+    p.add_argument("--compile-cache", default=os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache"))
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    for flag in ("demo_episodes", "episodes", "eval_batch", "exec_steps", "fig3_episodes", "fig3_every"):
+        if getattr(a, flag) < 1:
+            p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: expected an integer >= 1")
+    for flag in ("pretrain_steps", "finetune_steps", "baseline_steps", "batch"):
+        if getattr(a, flag) is not None and getattr(a, flag) < 1:
+            p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: expected an integer >= 1")
+    if a.max_minutes is not None and not a.max_minutes > 0:
+        p.error(f"--max-minutes {a.max_minutes}: expected a number > 0")
+    for flag in ("pretrained", "demos"):
+        if getattr(a, flag) and not os.path.exists(getattr(a, flag)):
+            p.error(f"--{flag} {getattr(a, flag)}: no such folder")
+    return a
+
+
+def main(argv=None, runner=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
+    runner = runner or Runner(args)
+    jobs = plan(args.target, args.seeds)
+    command = "python -m train.paper " + " ".join(shlex.quote(x) for x in argv)
+    if args.plan:
+        for job in jobs:
+            print(f"[{'done' if runner.done(job) else 'todo'}] {job.describe()}")
+        return 0
+    if not args.write_only:
+        import envs_mjx  # noqa: F401  (its XLA:CPU flag must precede JAX's backends)
+        finished = execute(jobs, runner, args.max_minutes)
+        print(f"[paper] {args.target}: {'every cell is done' if finished else 'not finished (resumable)'}")
+    paths = write(args.target, args, runner, command)
+    print(f"[paper] wrote {', '.join(str(v) for v in paths.values() if v)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
