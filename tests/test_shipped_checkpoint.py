@@ -25,9 +25,12 @@ def test_shipped_checkpoint_loads_hash_matches_and_acts():
     lp = load_policy(ROOT)
     cfg = lp.cfg
     assert cfg.variant == "Ex0" and lp.stats.relative_actions
-    # written before config.Compute: its model config holds the compute options, which map onto Compute
-    assert {"dtype", "attention_impl", "expert_kernels"} <= set(meta["extra"]["model_config"])
+    # the model config is what the checkpoint is; how it was computed is recorded apart (config.Compute)
+    assert "dtype" not in meta["extra"]["model_config"] and meta["extra"]["compute"]["dtype"] == "float32"
     assert lp.compute == policy.Compute() and "dtype" not in policy.config_to_json(cfg)
+    # the recipe's probe, gate and pixels, trained on all six tasks with grounding scenes
+    assert cfg.aux_privileged > 0 and cfg.cross_gate_open and cfg.image_norm == "standard"
+    assert meta["extra"]["train_config"]["grounding_batch"] > 0 and meta["extra"]["train_config"]["ema_decay"] > 0
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(lp.params))
     r = np.random.default_rng(0)
     s = cfg.image_size
