@@ -36,6 +36,8 @@ def fails(capsys, argv, message):
     (["eval", "--episodes", "-3"], "--episodes -3: expected an integer >= 1"),  # used to be an MLIRError
     (["eval", "--eval-batch", "0"], "--eval-batch 0: expected an integer >= 1"),
     (["eval", "--exec-steps", "0"], "--exec-steps 0: expected an integer >= 1"),
+    (["eval", "--temporal-ensemble", "0.01"], "--temporal-ensemble re-plans every control step: pass --exec-steps 1"),
+    (["eval", "--temporal-ensemble", "-1", "--exec-steps", "1"], "--temporal-ensemble -1.0: expected a finite number"),
     (["all", "--demo-episodes", "0"], "--demo-episodes 0: expected an integer >= 1"),
     (["all", "--seed", "-1"], "--seed -1: expected an integer >= 0"),
     (["all", "--lr", "nan"], "--lr nan: expected a finite number > 0"),

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx.rollout import Controller, run_episode
-from train import policy
+from train import policy, temporal_ensemble
 from train.action_space import decode
 from train.normalization import NormStats, normalize
 from train.wilson import wilson_interval
@@ -40,6 +40,7 @@ class EvalConfig:
     seed: int = 1000
     demo_seed: int | None = None  # set: reset episode i from the demo key of `envs_mjx.generate --seed demo_seed`
     # (episode i of the demos, same scene) instead of a key drawn from `seed`: the "memorize" rung
+    temporal_ensemble: float | None = None  # set: ACT's temporal ensembling with weight exp(-k * i) (exec_steps 1)
 
     def __post_init__(self):
         low = {"episodes": 1, "batch": 1, "horizon": 0, "exec_steps": 1, "slow_ratio": 1, "seed": 0}
@@ -51,6 +52,13 @@ class EvalConfig:
             raise ValueError(f"EvalConfig: demo_seed={self.demo_seed!r}: expected None or an integer >= 0")
         if not 0.0 <= self.dropout_p <= 1.0:
             raise ValueError(f"EvalConfig: dropout_p={self.dropout_p!r}: expected a probability in [0, 1]")
+        if self.temporal_ensemble is not None:
+            k = self.temporal_ensemble
+            if isinstance(k, bool) or not isinstance(k, (int, float)) or not np.isfinite(k) or k < 0:
+                raise ValueError(f"EvalConfig: temporal_ensemble={k!r}: expected None or a finite k >= 0")
+            if self.exec_steps != 1:
+                raise ValueError(f"EvalConfig: temporal_ensemble re-plans every control step: exec_steps must be 1, "
+                                 f"not {self.exec_steps}")
 
 
 def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
@@ -94,12 +102,13 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
         def slow(s):
             return policy.slow_stream(params, slow_inputs(s.obs), cfg, compute)
 
-        def init(s):  # (cache, fast calls it has served, gate on at the last tick, key)
+        def init(s):  # (cache, fast calls it has served, gate on at the last tick, key, temporal ensemble)
             cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: slow(s)))
-            return cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key
+            return (cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key,
+                    temporal_ensemble.init(cfg.chunk, cfg.action_dim))
 
         def act(carry, s):
-            cache, since, gate_on, key = carry
+            cache, since, gate_on, key, ens = carry
             key, k_fast, k_drop = jax.random.split(key, 3)
             refresh = jnp.logical_or(~gate_on, since >= ratio)
             cache = jax.lax.cond(refresh, lambda: slow(s), lambda: cache)
@@ -109,7 +118,10 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             chunk = decode(actions[0], s.obs["state"], stats)  # [H, 14] absolute targets
             gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
             info = {"gate_prob": prob[0], "gate_on": gate_on, "slow_refresh": refresh}
-            return chunk[:n_exec], (cache, since, gate_on, key), info
+            if ecfg.temporal_ensemble is not None:  # n_exec == 1: the weighted mean over the chunks so far
+                action, ens = temporal_ensemble.step(ens, chunk, ecfg.temporal_ensemble)
+                chunk = action[None]
+            return chunk[:n_exec], (cache, since, gate_on, key, ens), info
 
         return Controller(init, act)
 

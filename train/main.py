@@ -107,6 +107,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--horizon", type=int, default=0, help="control steps per episode (0 = the task's horizon)")
     g.add_argument("--exec-steps", type=int, default=4,
                    help="actions executed from each fresh chunk (default 4, as the recipe was measured; 1 = re-plan every step)")
+    g.add_argument("--temporal-ensemble", type=float, default=None, metavar="K",
+                   help="ACT's temporal ensembling (train/temporal_ensemble.py): re-plan every step and execute the "
+                        "mean of all chunks' predictions, weights exp(-K * i) from the oldest; needs --exec-steps 1")
     g.add_argument("--touch", nargs="+", default=None, choices=["with", "zeros", "dropout"],
                    help="touch conditions at inference (default: all three)")
     g.add_argument("--eval-seed", type=int, default=None, metavar="S",
@@ -141,10 +144,13 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
     numbers = {"--lr": (args.lr, lambda x: x > 0, "> 0"), "--max-minutes": (args.max_minutes, lambda x: x > 0, "> 0"),
                "--ema": (args.ema, lambda x: 0 <= x < 1, "in [0, 1)"),
                "--state-noise": (args.state_noise, lambda x: x >= 0, ">= 0"),
-               "--state-dropout": (args.state_dropout, lambda x: 0 <= x < 1, "in [0, 1)")}
+               "--state-dropout": (args.state_dropout, lambda x: 0 <= x < 1, "in [0, 1)"),
+               "--temporal-ensemble": (args.temporal_ensemble, lambda x: x >= 0, ">= 0")}
     for flag, (value, ok, allowed) in numbers.items():
         if value is not None and not (math.isfinite(value) and ok(value)):
             p.error(f"{flag} {value}: expected a finite number {allowed}")
+    if args.temporal_ensemble is not None and args.exec_steps != 1:
+        p.error(f"--temporal-ensemble re-plans every control step: pass --exec-steps 1 (got {args.exec_steps})")
     configs = sorted(policy.model_config_lib.CONFIGS)
     if args.config not in configs:
         p.error(f"--config {args.config!r}: expected one of {', '.join(configs)}")
@@ -396,7 +402,7 @@ def eval_config(args):
     from train.evaluate import EvalConfig
     return EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
                       exec_steps=args.exec_steps, seed=1000 + args.seed if args.eval_seed is None else args.eval_seed,
-                      demo_seed=args.on_demos)
+                      demo_seed=args.on_demos, temporal_ensemble=args.temporal_ensemble)
 
 
 def stage_eval(args, models: list[str] | None = None) -> list[dict]:
