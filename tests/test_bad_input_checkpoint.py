@@ -110,8 +110,15 @@ def test_a_negative_step_is_refused(tmp_path):
     assert os.listdir(tmp_path) == []  # used to write step_-000001, which latest() never finds
 
 
-def test_the_shipped_checkpoint_has_no_meta_hash_and_loads():
-    path = checkpoint.latest(os.path.join(SHIPPED, "ckpt"))
-    assert "meta_sha256" not in json.load(open(os.path.join(path, "meta.json")))
+def test_a_checkpoint_written_before_the_meta_hash_still_loads(tmp_path):
+    import shutil
+    src = checkpoint.latest(os.path.join(SHIPPED, "ckpt"))
+    path = str(tmp_path / "ckpt" / os.path.basename(src))
+    shutil.copytree(src, path)
+    meta_file = os.path.join(path, "meta.json")
+    assert "meta_sha256" in json.load(open(meta_file))  # the shipped one has it
+    meta = json.load(open(meta_file))
+    del meta["meta_sha256"]
+    json.dump(meta, open(meta_file, "w"))
     meta = checkpoint.read_meta(path)  # every check but the meta hash
     assert meta["extra"]["model_config"]["variant"] == "Ex0"

@@ -1,6 +1,7 @@
 """The policy server: served actions are the in-process streams' actions, bad requests get error replies
 (never a dead server), and the server stops cleanly (stop(), max_seconds, SIGTERM)."""
 import dataclasses
+import json
 import os
 import pathlib
 import re
@@ -19,6 +20,7 @@ pytest.importorskip("msgpack")
 
 from atvla_jax import config, policy, serve  # noqa: E402
 from atvla_jax.client import PolicyClient, ServerError, WireError, pack, unpack  # noqa: E402
+from train.main import SHIPPED  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = config.get("sim_small", variant="Ex3", slow_layers=1, expert_layers=2, chunk=8, adaln_zero=False)
@@ -191,7 +193,8 @@ def test_cli_serves_the_shipped_checkpoint_in_robot_units_and_stops_on_sigterm()
         with PolicyClient("127.0.0.1", port) as client:
             meta = client.metadata
             assert (meta["variant"], meta["units"], meta["tactile_format"]) == ("Ex0", "env", None)
-            assert meta["text_instructions"] and meta["step"] == 6000
+            shipped_step = json.load(open(os.path.join(SHIPPED, "export.json")))["step"]
+            assert meta["text_instructions"] and meta["step"] == shipped_step
             images = (rng.random((3, 32, 32, 3)) * 255).astype(np.uint8)
             client.slow(images, "stamp inside the red square")
             state = np.array([0.0, 0.3, 0.3, 0, 0, 0, 0, 0.0, -0.3, 0.3, 0, 0, 0, 0], np.float32)
