@@ -27,7 +27,7 @@ SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 # Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
 DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 8, "eval_tasks": ["stamp", "pick_place"],
-            "episodes": 8, "eval_batch": 8}
+            "episodes": 32, "eval_batch": 32}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
