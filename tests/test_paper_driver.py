@@ -282,3 +282,11 @@ def paper_policy_init(cfg):
     import jax
     from train import policy
     return policy.init_params(jax.random.key(3), cfg)
+
+
+def test_defaults_start_from_the_shipped_checkpoint_and_none_trains_one():
+    from train.main import SHIPPED
+    a = paper.parse_args(["table2"])
+    assert os.path.abspath(a.pretrained) == SHIPPED and a.batch == paper.PAPER_SMALL_BATCH
+    assert paper.parse_args(["table2", "--pretrained", "none"]).pretrained is None  # used to fail: "no such folder"
+    assert paper.parse_args(["table2", "--config", "sim"]).pretrained is None

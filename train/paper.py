@@ -135,11 +135,6 @@ class Runner:
         self.args = args
         self.run_dir = args.run
         self.demos = args.demos or os.path.join(args.run, "demos")
-        if args.pretrained is None and args.config == "sim_small":
-            from train.main import SHIPPED
-            args.pretrained = os.path.relpath(SHIPPED)  # the recipe's pretrained vanilla VLA (checkpoints/README.md)
-        if args.pretrained == "none":
-            args.pretrained = None
         self.pretrained = args.pretrained or os.path.join(args.run, "pretrain")
         # the shipped checkpoint's presets are the CPU default run's (100 fine-tune steps); the tables need more
         small = args.config == "sim_small"
@@ -148,8 +143,6 @@ class Runner:
                                                           else preset(args.config, "finetune").steps),
                       "baseline": args.baseline_steps or (PAPER_SMALL_STEPS["baseline"] if small
                                                           else preset(args.config, "pretrain").steps)}
-        if small and not args.batch:
-            args.batch = PAPER_SMALL_BATCH
         self._rollouts: dict = {}
 
     # where things are
@@ -409,6 +402,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--compile-cache", default=os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache"))
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    if a.pretrained is None and a.config == "sim_small":
+        from train.main import SHIPPED
+        a.pretrained = os.path.relpath(SHIPPED)  # the recipe's pretrained vanilla VLA (checkpoints/README.md)
+    elif a.pretrained == "none":
+        a.pretrained = None
+    if a.batch is None and a.config == "sim_small":
+        a.batch = PAPER_SMALL_BATCH
     for flag in ("demo_episodes", "episodes", "eval_batch", "exec_steps", "fig3_episodes", "fig3_every"):
         if getattr(a, flag) < 1:
             p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: expected an integer >= 1")
