@@ -102,10 +102,10 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
         def slow(s):
             return policy.slow_stream(params, slow_inputs(s.obs), cfg, compute)
 
-        def init(s):  # (cache, fast calls it has served, gate on at the last tick, key, temporal ensemble)
+        def init(s):  # (cache, fast calls it has served, gate on at the last tick, key, temporal ensemble or None)
             cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: slow(s)))
-            return (cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key,
-                    temporal_ensemble.init(cfg.chunk, cfg.action_dim))
+            ens = None if ecfg.temporal_ensemble is None else temporal_ensemble.init(cfg.chunk, cfg.action_dim)
+            return cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key, ens
 
         def act(carry, s):
             cache, since, gate_on, key, ens = carry
