@@ -7,7 +7,7 @@
 #   EVAL_T (time kept for the eval, 120 s), SCENES (rendered scenes per task for grounding co-training,
 #   train/grounding.py, 8192; 0 = off). Measured on one H100 (docs/results.md): demos + scenes 82 s, 36,000 x 128
 #   steps 330 s, eval of six tasks x 200 episodes 80 s.
-# $OUT gets the exported checkpoint's files flat in ck/ (arrays.npz, meta.json, export.json: the lent machine does
+# $OUT gets (8 files, the lent machine's limit) the card and timings, the exported checkpoint's files flat in ck/ (arrays.npz, meta.json, export.json: the lent machine does
 # not send nested folders back; put the first two in DIR/ckpt/step_N/ and export.json in DIR), the eval tables,
 # metrics and timings.
 set -uo pipefail
@@ -16,7 +16,7 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
 OUT_DIR="${OUT:-runs/gpu_recipe_out}"; RUN="${RUN:-runs/gpu_recipe}"
 TASKS="${TASKS:-stamp wipe_vase unscrew_lid unzip_bag pick_place open_drawer}"
 mkdir -p "$OUT_DIR" "$RUN"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT_DIR/card.txt" 2>/dev/null || true
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT_DIR/timings.txt" 2>/dev/null || true  # card (<= 8 files come back)
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
 for t in $TASKS; do
   [ -f "$RUN/demos_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
