@@ -12,7 +12,9 @@ import jax.numpy as jnp
 from atvla_jax.attention import head_major
 from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.dit_block import N_MODULATIONS, dense_ops, dit_block, init_dit_block
+from atvla_jax.dit_block import layer_modulation as block_modulation
 from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
+from atvla_jax.serving_params import check_form
 from atvla_jax.slow_cache import SlowCache
 
 
@@ -36,6 +38,16 @@ def time_conditioning(params: dict, t: jax.Array, cfg: Config) -> tuple[jax.Arra
     emb = mlp(params["time_mlp"], sinusoidal_embedding(t, cfg.time_embed_dim))
     emb = jax.nn.silu(emb)
     return dense(params["time_modulation"], emb), dense(params["final_modulation"], emb)
+
+
+def layer_modulation(params: dict, block_mod: jax.Array, compute: Compute = COMPUTE) -> jax.Array:
+    """With `compute.fuse_expert`, every layer's adaLN vectors of every flow time at once: the shared time modulation
+    `block_mod [N, 9, D]` plus the stacked per-layer offsets (`serving_params`) -> `[N, L, 9, D]` in the compute
+    dtype, one op per call instead of one per layer-step. Otherwise `block_mod` as it is (each block adds its own)."""
+    if not compute.fuse_expert:
+        return block_mod
+    dtype = jnp.dtype(compute.dtype)
+    return (block_mod.astype(dtype)[..., None, :, :] + params["block_modulation"]).astype(dtype)
 
 
 def expert_attention(compute: Compute, return_weights: bool = False) -> str:
@@ -80,9 +92,10 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
                   return_weights: bool = False):
     """Predict the flow velocity.
 
-    cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]`, final_mod
-    `[B or 1, 2, D]`, layers_kv per layer from `layer_caches(cache, compute, return_weights)`,
-    mask `[B, T]`.
+    cond `[B, D]` condition token, x_t `[B, H, A]` noisy actions, block_mod `[B or 1, 9, D]` (with
+    `compute.fuse_expert`: every layer's, `[B or 1, L, 9, D]` from `layer_modulation`), final_mod `[B or 1, 2, D]`,
+    layers_kv per layer from `layer_caches(cache, compute, return_weights)`, mask `[B, T]`. Params in the form
+    `compute` reads (`serving_params.serving_params` for the fused and int8 options).
     Returns v `[B, H, A]` f32 (and cross-attention weights `[L, B, Hq, 1+H, T]` if `return_weights`).
     """
     dtype = jnp.dtype(compute.dtype)
@@ -95,11 +108,12 @@ def action_expert(params: dict, cond: jax.Array, x_t: jax.Array, block_mod: jax.
         from atvla_jax.kernels.attention import key_bias, padded_length
         mask, self_mask = key_bias(mask, padded_length(mask.shape[1])), key_bias(self_mask)
     ops = dense_ops(compute)
+    check_form(params, compute)
     weights = []
-    for block, (keys, values) in zip(params["blocks"], layers_kv):
+    for i, (block, (keys, values)) in enumerate(zip(params["blocks"], layers_kv)):
+        mod = block_mod[:, i] if compute.fuse_expert else block_modulation(block, block_mod, dtype)
         with jax.named_scope("dit_block"):
-            x, w = dit_block(block, x, block_mod, keys, values, mask, cfg, ops=ops, attention=impl,
-                             self_mask=self_mask)
+            x, w = dit_block(block, x, mod, keys, values, mask, cfg, ops=ops, attention=impl, self_mask=self_mask)
         weights.append(w)
     shift, scale = final_mod[:, 0].astype(dtype), final_mod[:, 1].astype(dtype)
     x = layer_norm({}, x[:, 1: 1 + cfg.chunk]) * (1 + scale[:, None]) + shift[:, None]

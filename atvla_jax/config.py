@@ -26,6 +26,9 @@ EXPERT_ATTENTIONS = ("einsum", "dot_product", "cudnn", "pallas")
 # The action expert's dense sub-layers: "jnp" (jnp ops, compiled by XLA) or "pallas" (`kernels.dense`:
 # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only).
 EXPERT_DENSES = ("jnp", "pallas")
+# The action expert blocks' dense weights: "float" (the checkpoint's, cast to `dtype`) or "int8" (weight-only int8,
+# symmetric per output channel, `quantize`: the dot reads the int8 values, the scale multiplies its output).
+EXPERT_WEIGHTS = ("float", "int8")
 VISION_STEMS = ("linear", "conv")
 GRIP_DIMS = (6, 13)  # the grip entries of the 14-D state (per arm: x, y, z, rx, ry, rz, grip)
 PROPRIO = {"full": None, "grip": GRIP_DIMS, "none": ()}  # state dims the state encoder reads (None = all)
@@ -234,13 +237,28 @@ class Compute:
     unroll_steps: bool = False  # the Euler loop as straight-line code instead of one fori_loop
     expert_attention: str = "einsum"  # the action expert's attention: one of EXPERT_ATTENTIONS
     expert_dense: str = "jnp"  # the action expert's dense sub-layers: one of EXPERT_DENSES
+    # Serving options (issue 16). Each of the last two reads params in its own form: `serving_params.serving_params`
+    # makes that form from a checkpoint's params once, at serve time (checkpoints never hold it).
+    euler_steps: int = 0  # Euler steps of the sampler; 0 = the model config's `flow_steps` (what it trained with)
+    fuse_expert: bool = False  # the expert's fused form: every layer's adaLN modulation of every Euler step added
+    # once per call (one op, not one per layer-step) and LayerNorm + modulation as one f32 expression (one pass of
+    # statistics, one cast) feeding each matmul (`dit_block.FUSED_DENSE`)
+    expert_weights: str = "float"  # the expert blocks' dense weights: one of EXPERT_WEIGHTS
 
     def __post_init__(self):
         _check_field_types(self)
         for name, allowed in (("dtype", DTYPES), ("expert_attention", EXPERT_ATTENTIONS),
-                              ("expert_dense", EXPERT_DENSES)):
+                              ("expert_dense", EXPERT_DENSES), ("expert_weights", EXPERT_WEIGHTS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {allowed}")
+        if self.expert_dense == "pallas" and (self.fuse_expert or self.expert_weights != "float"):
+            raise ValueError("expert_dense='pallas' reads the float, unfused expert: fuse_expert and "
+                             "expert_weights='int8' are jnp-path options")
+
+    @property
+    def transforms_params(self) -> bool:
+        """Whether this compute reads params in a serving form (`serving_params.serving_params` makes it)."""
+        return self.fuse_expert or self.expert_weights != "float"
 
     @property
     def uses_pallas(self) -> bool:
@@ -273,7 +291,7 @@ def split_legacy(fields: dict) -> tuple[dict, Compute]:
 
 # Ranges of the numeric fields (every other int field is a size: >= 1). Checked on every construction, so a
 # config from `--set`, `dataclasses.replace` or a checkpoint's JSON never reaches the model with a size of 0.
-_AT_LEAST_ZERO = ("privileged_dim", "vit_layers", "slow_layers")
+_AT_LEAST_ZERO = {"Config": ("privileged_dim", "vit_layers", "slow_layers"), "Compute": ("euler_steps",)}
 _POSITIVE_FLOATS = ("vit_mlp_ratio", "mlp_ratio", "expert_mlp_ratio", "time_beta_a", "time_beta_b")
 _NONNEGATIVE_FLOATS = ("aux_privileged", "gate_loss_weight")
 
@@ -285,7 +303,7 @@ def _check_field_types(cfg: Config | Compute) -> None:
         if kind == "bool" and not isinstance(value, bool):
             raise ValueError(f"{f.name}={value!r}: expected True or False")
         if kind == "int":
-            low = 0 if f.name in _AT_LEAST_ZERO else 1
+            low = 0 if f.name in _AT_LEAST_ZERO[type(cfg).__name__] else 1
             if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
                 raise ValueError(f"{f.name}={value!r}: expected an integer >= {low}")
         if kind == "float":
@@ -296,7 +314,8 @@ def _check_field_types(cfg: Config | Compute) -> None:
                 raise ValueError(f"{f.name}={value!r}: expected {allowed}")
 
 
-COMPUTE = Compute()  # the default: f32, one fori_loop, einsum attention, jnp dense layers
+COMPUTE = Compute()  # the default: f32, one fori_loop, einsum attention, jnp dense layers, the config's flow
+# steps, the checkpoint's params as they are
 
 CONFIGS = {
     # trains on 2 CPU cores in minutes; fast stream sized for <= 10 ms at batch 1 on 2 CPU cores

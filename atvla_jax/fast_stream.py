@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from atvla_jax.action_expert import action_expert, layer_caches, time_conditioning
+from atvla_jax.action_expert import action_expert, layer_caches, layer_modulation, time_conditioning
 from atvla_jax.adaptive_cross_attention import select_query_token
 from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.flow_matching import euler_sample, time_grid
@@ -56,7 +56,8 @@ def query_switch(state_token, tactile_token, logit, cfg: Config, active=None):
 def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.Array, cfg: Config, *,
                    compute: Compute = COMPUTE) -> jax.Array:
     """Euler-integrate the expert's flow from `noise [B, H, A]` given the condition token `cond [B, D]`."""
-    block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)  # [N, 9, D], [N, 2, D]
+    block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg, compute), cfg)  # [N, 9, D], [N, 2, D]
+    block_mod = layer_modulation(params["expert"], block_mod, compute)  # fuse_expert: [N, L, 9, D]
     layers_kv = layer_caches(cache, compute)
 
     def velocity(x, i):

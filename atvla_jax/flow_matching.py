@@ -1,5 +1,6 @@
 """Flow matching (as openpi): x_t = t * noise + (1 - t) * a, target u = noise - a, t ~ Beta(1.5, 1);
-Euler sampling from t = 1 (pure noise) to t = 0 in `cfg.flow_steps` steps inside one loop.
+Euler sampling from t = 1 (pure noise) to t = 0 in `sampler_steps(cfg, compute)` steps inside one loop (the
+config's `flow_steps` unless `Compute.euler_steps` serves with fewer or more).
 """
 from __future__ import annotations
 
@@ -36,16 +37,23 @@ def flow_matching_loss(v: jax.Array, u: jax.Array, action_mask: jax.Array) -> ja
     return jnp.sum(jnp.where(mask > 0, per_step * mask, 0.0)) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def time_grid(cfg: Config) -> jax.Array:
-    """`[flow_steps]` the times at which the Euler sampler evaluates the velocity: 1, 1 - 1/N, ..., 1/N."""
-    return 1.0 - jnp.arange(cfg.flow_steps, dtype=jnp.float32) / cfg.flow_steps
+def sampler_steps(cfg: Config, compute: Compute = COMPUTE) -> int:
+    """N, the Euler steps the sampler runs: `compute.euler_steps`, or the config's `flow_steps` when that is 0."""
+    return compute.euler_steps or cfg.flow_steps
+
+
+def time_grid(cfg: Config, compute: Compute = COMPUTE) -> jax.Array:
+    """`[N]` the times at which the Euler sampler evaluates the velocity: 1, 1 - 1/N, ..., 1/N."""
+    n = sampler_steps(cfg, compute)
+    return 1.0 - jnp.arange(n, dtype=jnp.float32) / n
 
 
 def euler_sample(velocity: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, cfg: Config, *,
                  compute: Compute = COMPUTE) -> jax.Array:
     """Integrate dx/dt = v from t = 1 to 0: `velocity(x [B, H, A], step i) -> [B, H, A]`, noise `[B, H, A]`
     (`compute.unroll_steps`: as straight-line code)."""
-    dt = -1.0 / cfg.flow_steps
+    n = sampler_steps(cfg, compute)
+    dt = -1.0 / n
 
     def step(i, x):
         with jax.named_scope("euler_step"):
@@ -53,7 +61,7 @@ def euler_sample(velocity: Callable[[jax.Array, jax.Array], jax.Array], noise: j
 
     if compute.unroll_steps:
         x = noise
-        for i in range(cfg.flow_steps):
+        for i in range(n):
             x = step(i, x)
         return x
-    return jax.lax.fori_loop(0, cfg.flow_steps, step, noise)
+    return jax.lax.fori_loop(0, n, step, noise)

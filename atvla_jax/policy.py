@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from atvla_jax import input_faults, observations
 from atvla_jax.action_loss import action_loss
-from atvla_jax.action_expert import action_expert, init_action_expert, layer_caches, time_conditioning
+from atvla_jax.action_expert import action_expert, init_action_expert, layer_caches, layer_modulation, time_conditioning
 from atvla_jax.config import COMPUTE, Compute, Config
 from atvla_jax.fast_stream import fast_stream as _fast_stream
 from atvla_jax.fast_stream import fast_tokens, query_switch
@@ -200,16 +200,18 @@ def _maps_impl(params, obs_slow, obs_fast, key, cfg, query=None, compute=COMPUTE
     state_token, tactile_token, logit = fast_tokens(params, obs_fast, cfg, compute=compute)
     active = None if query is None else jnp.full((b,), query == "tactile")
     cond, prob = query_switch(state_token, tactile_token, logit, cfg, active=active)
-    block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg), cfg)
+    times = time_grid(cfg, compute)
+    block_mod, final_mod = time_conditioning(params["expert"], times, cfg)
+    block_mod = layer_modulation(params["expert"], block_mod, compute)
     noise = jax.random.normal(key, (b, cfg.chunk, cfg.action_dim), jnp.float32)
     layers_kv = layer_caches(cache, compute, return_weights=True)
 
     def step(x, i):
         v, w = action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], layers_kv,
                              cache.mask, cfg, compute=compute, return_weights=True)
-        return x - v / cfg.flow_steps, w
+        return x - v / times.shape[0], w
 
-    actions, weights = jax.lax.scan(step, noise, jnp.arange(cfg.flow_steps))
+    actions, weights = jax.lax.scan(step, noise, jnp.arange(times.shape[0]))
     return {"weights": weights.mean(0), "mask": cache.mask, "actions": actions, "gate_prob": prob}
 
 
