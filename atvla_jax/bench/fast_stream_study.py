@@ -109,6 +109,32 @@ def variants(device: str, cfg):
     return out
 
 
+def serving_variants(device: str, cfg):
+    """The serving options of issue 16 (`--variants serving`): on the fastest serve_bench settings of the profile of
+    2026-12-15 (fori_loop, CUDA graphs incl. while loops, on GPU), the fused expert, int8 weights, both, fewer Euler
+    steps on the best of them, and the cuDNN attention (full-shape mask, first run on a GPU)."""
+    graphs = {"xla_gpu_enable_command_buffer": COMMAND_BUFFER_ALL, "xla_gpu_graph_min_graph_size": 1} \
+        if device == "gpu" else {}
+    fused, int8 = {"fuse_expert": True}, {"expert_weights": "int8"}
+    both = {**fused, **int8}
+    out = [("baseline (fori + graphs)" if graphs else "baseline (fori)", {}, graphs),
+           ("fused", fused, graphs),
+           ("int8", int8, graphs),
+           ("fused + int8", both, graphs),
+           ("fused + int8, 2 Euler steps", {**both, "euler_steps": 2}, graphs),
+           ("fused + int8, 1 Euler step", {**both, "euler_steps": 1}, graphs),
+           ("2 Euler steps", {"euler_steps": 2}, graphs),
+           ("fused + int8, unrolled", {**both, "unroll_steps": True}, graphs)]
+    attention = "cudnn" if device == "gpu" else "dot_product"
+    out += [(f"{attention} attention", {"expert_attention": attention}, graphs),
+            (f"fused + int8 + {attention} attention", {**both, "expert_attention": attention}, graphs),
+            (f"{attention} attention, unrolled, no graphs", {"expert_attention": attention, "unroll_steps": True}, {})]
+    return out
+
+
+VARIANT_SETS = {"study": variants, "serving": serving_variants}
+
+
 def split_overrides(overrides: dict) -> tuple[dict, dict]:
     """A variant's overrides -> (the model config's, `config.Compute`'s)."""
     from atvla_jax.config import Compute
@@ -127,6 +153,12 @@ def serve_bench_args(overrides: dict, options: dict) -> list[str] | None:
         out += ["--attention-impl", compute["expert_attention"]]
     if "expert_dense" in compute:
         out += ["--expert-kernels", compute["expert_dense"]]
+    if compute.get("fuse_expert"):
+        out += ["--fuse-expert"]
+    if "expert_weights" in compute:
+        out += ["--expert-weights", compute["expert_weights"]]
+    if compute.get("euler_steps"):
+        out += ["--euler-steps", str(compute["euler_steps"])]
     if options:
         flag = lambda v: str(v).lower() if isinstance(v, bool) else v  # noqa: E731  (XLA_FLAGS spells true/false)
         out += ["--xla-flags", " ".join(f"--{k}={flag(v)}" for k, v in options.items())]
@@ -150,6 +182,8 @@ def run(args):
     from atvla_jax import config, observations, policy
     from atvla_jax.bench.timing import measure_bandwidth, peak_memory, percentiles, random_obs, time_calls, tree_bytes
     from atvla_jax.bench.trace_summary import format_summary
+    from atvla_jax.flow_matching import sampler_steps
+    from atvla_jax.serving_params import serving_params
     from atvla_jax.slow_cache import SlowCache
 
     device = jax.devices()[0]
@@ -180,15 +214,17 @@ def run(args):
               "expert_layers": cfg.expert_layers, "iters": args.iters, "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "complete": False, "rows": []}
     rows = result["rows"]
-    for name, overrides, options in variants(args.device, cfg):
+    for name, overrides, options in VARIANT_SETS[args.variants](args.device, cfg):
         model_over, compute_over = split_overrides(overrides)
         vcfg, vcompute = dataclasses.replace(cfg, **model_over), dataclasses.replace(compute, **compute_over)
         p = params
         if vcfg.expert_layers != cfg.expert_layers:
             p = {**params, "expert": {**params["expert"], "blocks": params["expert"]["blocks"][:vcfg.expert_layers]}}
+        p = serving_params(p, vcompute)  # the fused / int8 form where the variant reads one
         cs = [c._replace(keys=c.keys[:vcfg.expert_layers], values=c.values[:vcfg.expert_layers]) for c in caches]
         row = {"variant": name, "overrides": overrides, "compiler_options": options,
-               "serve_bench_args": serve_bench_args(overrides, options)}
+               "serve_bench_args": serve_bench_args(overrides, options), "euler_steps": sampler_steps(vcfg, vcompute),
+               "bytes_per_step": tree_bytes(p) + tree_bytes(cs[0])}  # what each Euler step must read
         try:
             t0 = time.perf_counter()
             compiled = policy.fast_stream_jit.lower(p, cs[0], fast_in[0], keys[0], cfg=vcfg, compute=vcompute).compile(
@@ -223,18 +259,23 @@ def run(args):
     print(f"[fast_stream_study] read bandwidth {bandwidth / 1e9:.0f} GB/s; {cfg.flow_steps} steps x "
           f"{step_bytes / 2**20:.0f} MiB -> bytes floor {floor_ms:.3f} ms; peak memory {memory['peak_bytes'] / 2**20:.0f} MiB",
           flush=True)
+    for r in rows:  # each variant's own bytes floor (int8 reads fewer bytes, fewer steps read them fewer times)
+        r["bytes_floor_ms"] = r["euler_steps"] * r["bytes_per_step"] / bandwidth * 1e3
+        if "p50_ms" in r:
+            r["bytes_floor_fraction"] = r["bytes_floor_ms"] / r["p50_ms"]
     result.update(complete=True, load_average_1_5_15=list(os.getloadavg()), read_bandwidth_GBps=bandwidth / 1e9,
                   bytes_per_step=step_bytes, bytes_floor_ms=floor_ms, peak_memory=memory,
                   best_serve_bench_args=best_serve_bench_args(result))
     _write(path, result)
     print(f"\nfast stream variants: {cfg.name}, {result['device']}, {dtype}, batch {args.batch}")
-    print(f"{'variant':44s} {'p50 ms':>8s} {'p90 ms':>8s} {'launches':>9s} {'compile s':>9s}")
+    print(f"{'variant':44s} {'p50 ms':>8s} {'p90 ms':>8s} {'launches':>9s} {'compile s':>9s} {'floor ms':>8s} "
+          f"{'floor/p50':>9s}")
     for r in rows:
         if "error" in r:
             print(f"{r['variant']:44s} {'error':>8s}")
         else:
             print(f"{r['variant']:44s} {r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r.get('launches', -1):9d} "
-                  f"{r['compile_s']:9.1f}")
+                  f"{r['compile_s']:9.1f} {r['bytes_floor_ms']:8.3f} {r['bytes_floor_fraction']:9.0%}")
     print(f"bytes floor ({cfg.flow_steps} steps): {floor_ms:.3f} ms at {bandwidth / 1e9:.0f} GB/s")
     print(f"json: {path}")
     return result
@@ -274,6 +315,8 @@ def main(argv=None):
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="also trace N calls of each variant with jax.profiler and summarise its kernels (0: off)")
     p.add_argument("--xla-flags", default="", help="appended to XLA_FLAGS before the backend starts")
+    p.add_argument("--variants", default="study", choices=sorted(VARIANT_SETS),
+                   help="study: where the time goes (default); serving: the serving options of issue 16")
     p.add_argument("--json", default=None)
     run(p.parse_args(argv))
 

@@ -3,11 +3,15 @@
     python -m atvla_jax.serve_bench [--config sim_small|sim|go1] [--device cpu|gpu] [--dtype bf16|f32]
                                     [--steps N] [--batch B] [--iters N] [--json PATH] [--xla-flags "..."]
                                     [--unroll-steps] [--attention-impl einsum|dot_product|cudnn|pallas]
-                                    [--expert-kernels jnp|pallas]
+                                    [--expert-kernels jnp|pallas] [--fuse-expert] [--expert-weights float|int8]
+                                    [--euler-steps N]
 
 slow = `policy.slow_stream`, fast = `policy.fast_stream` on a cached SlowCache, apply = `policy.policy_apply`
-(both streams in one program, the 1:1 path). The last three flags are `config.Compute`'s fields
-(`unroll_steps`, `expert_attention`, `expert_dense`); their values from before it (`xla`) are still read.
+(both streams in one program, the 1:1 path). The last six flags are `config.Compute`'s fields
+(`unroll_steps`, `expert_attention`, `expert_dense`, and the serving options of issue 16 `fuse_expert`,
+`expert_weights`, `euler_steps`; the params are put in their form once, `serving_params`, after the bf16 cast);
+values from before `Compute` (`xla`) are still read. `--steps` changes the model config's flow steps, `--euler-steps`
+only the sampler's: the same program.
 
 Latency: p50/p90/p99 over `--iters` (>= 100) calls after warm-up, each timed with `block_until_ready`;
 fresh inputs per call (keys and states rotate through pre-placed device arrays, so nothing is copied
@@ -28,7 +32,8 @@ import time
 
 from atvla_jax.bench.timing import (measure_bandwidth, measure_matmul_rate, peak_memory, percentiles, program_flops,
                                     random_obs, time_calls, tree_bytes)
-from atvla_jax.config import EXPERT_ATTENTIONS, EXPERT_DENSES, LEGACY_COMPUTE, Compute, legacy_compute_value
+from atvla_jax.config import (EXPERT_ATTENTIONS, EXPERT_DENSES, EXPERT_WEIGHTS, LEGACY_COMPUTE, Compute,
+                              legacy_compute_value)
 
 MIN_ITERS = 100  # fewer timed calls make p99 a single sample
 
@@ -51,6 +56,10 @@ def parse_args(argv=None):
     p.add_argument("--expert-kernels", default="jnp", choices=_with_legacy("expert_kernels", EXPERT_DENSES),
                    help="Compute.expert_dense, the action expert's dense sub-layers: jnp ops or the Pallas kernels "
                         "(GPU; on CPU Pallas' interpreter runs them, for checking only; xla = jnp)")
+    p.add_argument("--fuse-expert", action="store_true", help="Compute.fuse_expert: the fused expert (issue 16)")
+    p.add_argument("--expert-weights", default="float", choices=EXPERT_WEIGHTS,
+                   help="Compute.expert_weights: int8 = weight-only int8 expert blocks (issue 16)")
+    p.add_argument("--euler-steps", type=int, default=0, help="Compute.euler_steps (0: the config's flow steps)")
     return p.parse_args(argv)
 
 
@@ -63,7 +72,8 @@ def compute_of(args):
     """The `config.Compute` the flags name."""
     return Compute(dtype={"bf16": "bfloat16", "f32": "float32"}[args.dtype], unroll_steps=args.unroll_steps,
                    expert_attention=legacy_compute_value("attention_impl", args.attention_impl),
-                   expert_dense=legacy_compute_value("expert_kernels", args.expert_kernels))
+                   expert_dense=legacy_compute_value("expert_kernels", args.expert_kernels),
+                   fuse_expert=args.fuse_expert, expert_weights=args.expert_weights, euler_steps=args.euler_steps)
 
 
 def run(args):
@@ -76,6 +86,8 @@ def run(args):
     import jax.numpy as jnp
 
     from atvla_jax import config, observations, policy
+    from atvla_jax.flow_matching import sampler_steps
+    from atvla_jax.serving_params import serving_params
 
     device = jax.devices()[0]
     compute = compute_of(args)
@@ -84,12 +96,14 @@ def run(args):
     if args.steps is not None:
         overrides["flow_steps"] = args.steps
     cfg = config.get(args.config, **overrides)
+    steps = sampler_steps(cfg, compute)
     print(f"[serve_bench] {cfg.name} {cfg.variant} on {device.platform}:{device.device_kind}, jax {jax.__version__}, "
-          f"dtype {dtype}, batch {args.batch}, flow steps {cfg.flow_steps}", flush=True)
+          f"dtype {dtype}, batch {args.batch}, flow steps {steps}, compute {compute}", flush=True)
 
     t0 = time.perf_counter()
     params = policy.init(jax.random.key(0), cfg)
     params = jax.device_put(policy.cast_params(params, jnp.dtype(dtype)), device)
+    params = serving_params(params, compute)  # the fused / int8 form, once (the checkpoint's params otherwise)
     jax.block_until_ready(params)
     init_s = time.perf_counter() - t0
     counts = policy.param_counts(params)
@@ -136,7 +150,7 @@ def run(args):
     cache_bytes = tree_bytes(caches[0])
     bytes_read = {
         "slow": tree_bytes({"slow": params["slow"], "cache_projection": params["cache_projection"]}),
-        "fast": cfg.flow_steps * (tree_bytes(fast_params) + cache_bytes),
+        "fast": steps * (tree_bytes(fast_params) + cache_bytes),
     }
     bytes_read["apply"] = bytes_read["slow"] + bytes_read["fast"]
     # straight-line code, so XLA counts every step; jnp ops, whose FLOPs XLA can count (not Pallas')
@@ -149,14 +163,15 @@ def run(args):
     flops["apply"] = flops["slow"] + flops["fast"]
     floors = {k: {"bytes": bytes_read[k], "flops": flops[k], "bytes_floor_ms": bytes_read[k] / bandwidth * 1e3,
                   "flops_floor_ms": flops[k] / matmul_rate * 1e3} for k in latency}
-    for f in floors.values():
+    for k, f in floors.items():
         f["floor_ms"] = max(v for v in (f["bytes_floor_ms"], f["flops_floor_ms"]) if v == v)  # skip NaN
+        f["bytes_floor_fraction"] = f["bytes_floor_ms"] / latency[k]["p50_ms"]  # of the bytes floor, reached at p50
 
     result = {
         "config": cfg.name, "variant": cfg.variant, "device": f"{device.platform}:{device.device_kind}",
         "n_devices": jax.device_count(), "host": platform.node(), "cpu_count": os.cpu_count(),
         "load_average_1_5_15": list(os.getloadavg()),
-        "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": cfg.flow_steps,
+        "jax": jax.__version__, "dtype": dtype, "batch": args.batch, "flow_steps": steps,
         "compute": dataclasses.asdict(compute), "xla_flags": os.environ.get("XLA_FLAGS", ""), "iters": args.iters,
         "param_counts": counts, "init_s": init_s, "compile_s": compile_s, "latency": latency,
         "peak_memory": memory, "measured": {"read_bandwidth_GBps": bandwidth / 1e9, "matmul_TFLOPs": matmul_rate / 1e12},
@@ -168,18 +183,18 @@ def run(args):
 
     print()
     print(f"AT-VLA serve_bench: {cfg.name} ({cfg.variant}), {result['device']}, {dtype}, batch {args.batch}, "
-          f"{cfg.flow_steps} flow steps, jax {jax.__version__}")
+          f"{steps} flow steps, jax {jax.__version__}")
     print("params: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in counts.items()))
     print(f"measured: read bandwidth {bandwidth / 1e9:.1f} GB/s, matmul {matmul_rate / 1e12:.3f} TFLOP/s; "
           f"peak memory {memory['peak_bytes'] / 2**20:.0f} MiB ({memory['source']}); "
           f"host load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     print(f"{'stream':6s} {'compile s':>9s} {'p50 ms':>9s} {'p90 ms':>9s} {'p99 ms':>9s} {'min ms':>9s} "
-          f"{'cpu ms':>9s} {'floor ms':>9s} {'(bytes)':>9s} {'(flops)':>9s}")
+          f"{'cpu ms':>9s} {'floor ms':>9s} {'(bytes)':>9s} {'(flops)':>9s} {'bytes/p50':>9s}")
     for k in latency:
         lat, fl = latency[k], floors[k]
         print(f"{k:6s} {compile_s[k]:9.2f} {lat['p50_ms']:9.3f} {lat['p90_ms']:9.3f} {lat['p99_ms']:9.3f} "
               f"{lat['min_ms']:9.3f} {lat['cpu_ms_per_call']:9.3f} {fl['floor_ms']:9.3f} {fl['bytes_floor_ms']:9.3f} "
-              f"{fl['flops_floor_ms']:9.3f}")
+              f"{fl['flops_floor_ms']:9.3f} {fl['bytes_floor_fraction']:9.0%}")
     print(f"json: {path}")
     return result
 
