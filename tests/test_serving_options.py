@@ -117,3 +117,27 @@ def test_compute_refuses_serving_options_the_pallas_kernels_cannot_read():
         Compute(expert_weights="int4")
     with pytest.raises(ValueError, match="euler_steps"):
         Compute(euler_steps=-1)
+
+
+def test_the_accuracy_measure_reports_each_option_against_the_references():
+    from atvla_jax.bench import serving_accuracy as acc
+
+    cfg = config.get("sim_small", adaln_zero=False, expert_layers=1, slow_layers=1, chunk=4)
+    params = policy.init(jax.random.key(0), cfg)
+    names = ("f32 fused", "f32 1 step")
+    result = acc.measure(params, cfg, acc.random_batches(cfg, 4, 2), jax.random.key(1), acc.selected(names),
+                         progress=False)
+    rows = {r["option"]: r["vs"] for r in result["rows"]}
+    assert result["n_obs"] == 4 and set(rows) == {"f32", "bf16", *names}
+    assert rows["f32"]["f32"]["max"] == 0 and rows["f32 fused"]["f32"]["max"] <= FUSED_TOL
+    assert rows["f32 1 step"]["f32"]["mean"] > 10 * rows["f32 fused"]["f32"]["mean"]
+    assert rows["bf16"]["f32"]["max"] > 0  # bf16 is measured against f32, not against itself
+    assert "f32 1 step" in acc.format_table(result)
+
+
+def test_study_variants_name_the_serve_bench_flags_of_each_option():
+    from atvla_jax.bench.fast_stream_study import serve_bench_args
+    from atvla_jax.bench.serve_bench import compute_of, parse_args
+
+    over = {"fuse_expert": True, "expert_weights": "int8", "euler_steps": 2}
+    assert compute_of(parse_args(serve_bench_args(over, {}))) == Compute(**over)
