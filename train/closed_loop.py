@@ -16,14 +16,28 @@ from train.report import markdown_table, write_results
 from train.trainer import load_policy
 
 
+def with_compute(lp, overrides=()):
+    """`lp` run with its compute options and the "FIELD=VALUE" `overrides` of `config.Compute` (e.g. `euler_steps=2`,
+    `fuse_expert=true`), its params in the form that compute reads (`serving_params`)."""
+    if not overrides:
+        return lp
+    from atvla_jax.serving_params import serving_params
+    from train import policy
+    compute = policy.with_overrides(lp.compute, overrides)
+    return dataclasses.replace(lp, compute=compute, params=serving_params(lp.params, compute))
+
+
 def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: str, *, touch=None,
-                    progress: bool = True, video: int = 0, video_view: str = "auto") -> list[dict]:
+                    progress: bool = True, video: int = 0, video_view: str = "auto", compute=()) -> list[dict]:
     """Evaluate every checkpoint of `paths` on every task of `tasks`; print and write the table to `out`.
+
+    `compute`: "FIELD=VALUE" overrides of every checkpoint's `config.Compute` (`with_compute`), e.g.
+    ("euler_steps=2",) to serve with fewer Euler steps.
 
     `video` N > 0: also write N episode videos per task and model to `out/videos` (train/video.py; `video_view`:
     the backend of their third-person panel, auto | raycast | mujoco | off). The summary
     figure (success per sub-stage with CIs, per model; train/eval_figure.py) goes to `out/summary.png`."""
-    policies = [(p, load_policy(p)) for p in paths]
+    policies = [(p, with_compute(load_policy(p), compute)) for p in paths]
     evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({lp.cfg.variant})", "path": p,
               "variant": lp.cfg.variant, "config": lp.cfg.name, "train_steps": lp.meta["step"], "tasks": {}}
              for p, lp in policies]
@@ -44,7 +58,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                 print(f"[eval] videos: {', '.join(files)}")
             # finished (model, task) parts are kept, so a run cut off by a time limit resumes
             tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, ti,
-                              dataclasses.asdict(ecfg), modes], sort_keys=True)
+                              dataclasses.asdict(ecfg), modes] + ([sorted(compute)] if compute else []), sort_keys=True)
             part = os.path.join(out, "parts", hashlib.sha256(tag.encode()).hexdigest()[:16] + ".json")
             if os.path.exists(part):
                 e["tasks"][task] = json.load(open(part))

@@ -413,7 +413,8 @@ def stage_eval(args, models: list[str] | None = None) -> list[dict]:
     paths = [os.path.join(args.run, m) if os.path.exists(os.path.join(args.run, m)) else m for m in models]
     ecfg = eval_config(args)
     return evaluate_models(paths, args.eval_tasks, ecfg, os.path.join(args.run, "eval"), touch=args.touch,
-                           progress=not args.no_progress, video=args.video, video_view=args.video_view)
+                           progress=not args.no_progress, video=args.video, video_view=args.video_view,
+                           compute=tuple(args.compute))
 
 
 def setup_jax(args) -> None:
