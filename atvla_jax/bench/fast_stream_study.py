@@ -117,19 +117,19 @@ def serving_variants(device: str, cfg):
         if device == "gpu" else {}
     fused, int8 = {"fuse_expert": True}, {"expert_weights": "int8"}
     both = {**fused, **int8}
-    out = [("baseline (fori + graphs)" if graphs else "baseline (fori)", {}, graphs),
-           ("fused", fused, graphs),
-           ("int8", int8, graphs),
-           ("fused + int8", both, graphs),
-           ("fused + int8, 2 Euler steps", {**both, "euler_steps": 2}, graphs),
-           ("fused + int8, 1 Euler step", {**both, "euler_steps": 1}, graphs),
-           ("2 Euler steps", {"euler_steps": 2}, graphs),
-           ("fused + int8, unrolled", {**both, "unroll_steps": True}, graphs)]
     attention = "cudnn" if device == "gpu" else "dot_product"
-    out += [(f"{attention} attention", {"expert_attention": attention}, graphs),
+    # most wanted first (a time box that cuts the study short keeps these); unrolled programs compile slowest
+    return [("baseline (fori + graphs)" if graphs else "baseline (fori)", {}, graphs),
+            ("fused", fused, graphs),
+            ("int8", int8, graphs),
+            ("fused + int8", both, graphs),
+            (f"{attention} attention", {"expert_attention": attention}, graphs),
             (f"fused + int8 + {attention} attention", {**both, "expert_attention": attention}, graphs),
+            ("fused + int8, 2 Euler steps", {**both, "euler_steps": 2}, graphs),
+            ("fused + int8, 1 Euler step", {**both, "euler_steps": 1}, graphs),
+            ("2 Euler steps", {"euler_steps": 2}, graphs),
+            ("fused + int8, unrolled", {**both, "unroll_steps": True}, graphs),
             (f"{attention} attention, unrolled, no graphs", {"expert_attention": attention, "unroll_steps": True}, {})]
-    return out
 
 
 VARIANT_SETS = {"study": variants, "serving": serving_variants}
