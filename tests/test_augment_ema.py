@@ -136,6 +136,8 @@ def test_stage_with_ema_saves_resumes_and_loads_the_average(demos, tmp_path):
     ft = TrainConfig(steps=1, batch_size=4, log_every=1, ema_decay=0.9, freeze_slow=True)
     state_d, _ = train_stage(d, cfg, ft, ds, mesh, init_from=lp, progress=False)
     assert json.load(open(os.path.join(d, "config.json")))["init_weights"] == "ema"
+    _, meta_d = checkpoint.load_flat(checkpoint.latest(os.path.join(d, "ckpt")))  # the init's provenance is kept
+    assert meta_d["extra"]["init_from"] == {"step": meta["step"], "sha256": meta["sha256"], "weights": "ema"}
     for tree in (state_d.params, state_d.ema):
         for k, v in _flat(tree["slow"]).items():
             np.testing.assert_array_equal(v, arrays["ema/slow/" + k], err_msg=k)

@@ -73,22 +73,49 @@ def test_empty_or_malformed_input_is_a_clear_error(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists() and not (tmp_path / "summary.png").exists()
 
 
-def test_every_eval_writes_its_summary_figure(tmp_path, monkeypatch):
-    """train.closed_loop.evaluate_models (the eval stage) leaves summary.png beside eval.json (sim and model faked)."""
+def _faked_closed_loop(monkeypatch, calls: list):
+    """train.closed_loop with the sim and the model faked; `calls` gets (task, task_index) per evaluate_task."""
     import types
 
     import train.closed_loop as closed_loop
-    from train.evaluate import EvalConfig
     lp = types.SimpleNamespace(cfg=types.SimpleNamespace(variant="Ex0", name="sim_small", image_size=32),
                                meta={"step": 1, "sha256": "0"}, stats=None, params=None, compute=None)
     monkeypatch.setattr(closed_loop, "load_policy", lambda path: lp)
     monkeypatch.setattr(closed_loop, "touch_modes", lambda cfg, ecfg: {"none": None})
-    monkeypatch.setattr(closed_loop.envs_mjx, "make", lambda task, **kw: None)
+    monkeypatch.setattr(closed_loop.envs_mjx, "make", lambda task, **kw: task)
     monkeypatch.setattr(closed_loop, "make_rollout", lambda *a, **kw: None)
-    monkeypatch.setattr(closed_loop, "evaluate_task",
-                        lambda *a, **kw: {"none": summary(["grasp", "place"], [3, 1])})
+
+    def evaluate_task(rollout, params, env, task_index, ecfg, modes, progress=None):
+        calls.append((env, task_index))
+        return {"none": summary(["grasp", "place"], [3, 1])}
+    monkeypatch.setattr(closed_loop, "evaluate_task", evaluate_task)
+    return closed_loop
+
+
+def test_every_eval_writes_its_summary_figure(tmp_path, monkeypatch):
+    """train.closed_loop.evaluate_models (the eval stage) leaves summary.png beside eval.json (sim and model faked)."""
+    from train.evaluate import EvalConfig
+    closed_loop = _faked_closed_loop(monkeypatch, [])
     out = tmp_path / "eval"
     closed_loop.evaluate_models([str(tmp_path / "model")], ["pick_place"], EvalConfig(episodes=8, batch=8), str(out),
                                 progress=False)
     assert (out / "eval.json").exists()
     is_png(out / "summary.png")
+
+
+def test_a_tasks_eval_episodes_do_not_depend_on_the_task_list(tmp_path, monkeypatch):
+    """pick_place gets the same episodes (reset-key salt) evaluated alone or after stamp; demo-key resets (the
+    memorize rung) are salted by the registry task id, as envs_mjx.generate salts them."""
+    from envs_mjx.tasks import task_id
+    from train.evaluate import EvalConfig
+    calls = []
+    closed_loop = _faked_closed_loop(monkeypatch, calls)
+    for i, tasks in enumerate((["pick_place"], ["stamp", "pick_place"])):
+        closed_loop.evaluate_models(["m"], tasks, EvalConfig(episodes=8, batch=8), str(tmp_path / f"e{i}"),
+                                    progress=False)
+    salts = [s for task, s in calls if task == "pick_place"]
+    assert len(salts) == 2 and salts[0] == salts[1]
+    calls.clear()
+    closed_loop.evaluate_models(["m"], ["stamp", "pick_place"], EvalConfig(episodes=8, batch=8, demo_seed=0),
+                                str(tmp_path / "demo"), progress=False)
+    assert calls == [("stamp", task_id("stamp")), ("pick_place", task_id("pick_place"))]

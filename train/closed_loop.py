@@ -8,10 +8,9 @@ import os
 import time
 
 import envs_mjx
-import envs_mjx.tasks as tasks_lib
 from tqdm import tqdm
 
-from train.evaluate import EvalConfig, evaluate_task, make_rollout, touch_modes
+from train.evaluate import EvalConfig, evaluate_task, make_rollout, task_salt, touch_modes
 from train.report import markdown_table, write_results
 from train.trainer import load_policy
 
@@ -46,18 +45,17 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     total = len(tasks) * sum(len(m) for m in modes_of) * ecfg.episodes
     bar = tqdm(total=total, desc="eval episodes", disable=not progress, dynamic_ncols=True)
     timings = {}
-    for ti, task in enumerate(tasks):
+    for task in tasks:
         env = envs_mjx.make(task, image_size=policies[0][1].cfg.image_size)
         for e, (path, lp), modes in zip(evals, policies, modes_of):
-            # demo-key resets are salted by the registry task id, as envs_mjx.generate salts them
-            index = tasks_lib.task_id(task) if ecfg.demo_seed is not None else ti
+            index = task_salt(task, ecfg.demo_seed)  # the task's episodes, whatever else is evaluated with it
             if video > 0:
                 from train.video import write_videos
                 files = write_videos(env, lp, ecfg, task, index, e["label"], video, os.path.join(out, "videos"),
                                      video_view)
                 print(f"[eval] videos: {', '.join(files)}")
             # finished (model, task) parts are kept, so a run cut off by a time limit resumes
-            tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, ti,
+            tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, index,
                               dataclasses.asdict(ecfg), modes] + ([sorted(compute)] if compute else []), sort_keys=True)
             part = os.path.join(out, "parts", hashlib.sha256(tag.encode()).hexdigest()[:16] + ".json")
             if os.path.exists(part):

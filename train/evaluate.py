@@ -69,12 +69,13 @@ def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
 
 
 def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, record: bool = False,
-                 compute: policy.Compute = policy.COMPUTE):
+                 compute: policy.Compute = policy.COMPUTE, probe=None):
     """jit(params, keys [B], reset_keys [B], keep_prob) -> (reached [B, n_stages] bool, diagnostics {name: [B]}).
 
     `record`: a third output, per control step {images, force6d, contact, gate_prob, gate_on, stage, slow_refresh,
     qpos} `[B, T, ...]` (what `train.video` draws; qpos for its third-person render). `compute`: how the policy
-    runs (`config.Compute`).
+    runs (`config.Compute`). `probe(state) -> pytree`: also returned per control step `[B, T, ...]` (after the
+    video record when both are asked), e.g. object positions for `train.failure_modes`.
 
     The episode is `envs_mjx.rollout.run_episode` with the policy as its controller (`policy_controller`). The
     normalization stats enter as traced arguments, not constants, so two models of one config compile to the
@@ -131,6 +132,8 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             out["video"] = {"images": nxt.obs["images"], "force6d": nxt.obs["tactile"]["force6d"],
                             "contact": nxt.obs["contact"], "gate_prob": info["gate_prob"], "gate_on": info["gate_on"],
                             "stage": nxt.stage, "slow_refresh": info["slow_refresh"], "qpos": nxt.data.qpos}
+        if probe is not None:
+            out["probe"] = probe(nxt)
         return out
 
     def episode(params, arrays, key, k_reset, keep_prob):
@@ -143,7 +146,8 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
                 "gate_agrees": (gate_on == contact).sum().astype(jnp.float32) / steps,
                 "slow_calls": frames["slow_refresh"][::n_exec].sum().astype(jnp.float32) / ticks}
         reached = s.success  # sticky: every sub-stage the episode ever reached
-        return (reached, diag, frames["video"]) if record else (reached, diag)
+        extra = ((frames["video"],) if record else ()) + ((frames["probe"],) if probe is not None else ())
+        return (reached, diag) + extra
 
     relative = stats.relative_actions
     arrays = {k: jnp.asarray(v) for k, v in stats._asdict().items() if k != "relative_actions" and v is not None}
@@ -163,6 +167,14 @@ def summarize(reached: np.ndarray, stage_names, diag: dict) -> dict:
         lo, hi = wilson_interval(int(x), n)
         stages.append({"name": name, "successes": int(x), "episodes": n, "rate": x / max(n, 1), "ci95": [lo, hi]})
     return {"stages": stages, **{k: float(np.mean(v)) for k, v in diag.items()}}
+
+
+def task_salt(task: str, demo_seed: int | None = None) -> int:
+    """The `task_index` of `episode_keys` for `task`: 0 for unseen scenes, so a task's episodes depend on the eval
+    seed alone (not on which other tasks are evaluated with it, nor in which order); the registry task id with
+    `demo_seed`, as `envs_mjx.generate` salts demo i's reset key."""
+    import envs_mjx.tasks as tasks_lib
+    return tasks_lib.task_id(task) if demo_seed is not None else 0
 
 
 def episode_keys(seed: int, task_index: int, episodes: int, batch: int, demo_seed: int | None = None):

@@ -13,7 +13,7 @@ with the same command; a training stage resumes from its checkpoint):
      task, into RUN/seed<S>/finetune_<V>; the baselines VTLA and RDP with `train.contact_phase.train_baseline` on the
      contact phase of Table 1's tasks, into RUN/seed<S>/baseline_<V>;
   3. every cell (row x task x seed): `--episodes` closed-loop episodes with the reset keys of
-     `train.evaluate.episode_keys(--eval-seed, task id)`, the same for every row and seed (paired), per-episode
+     `train.evaluate.episode_keys(--eval-seed, task_salt(task))` (those of `train.main eval`), the same for every row and seed (paired), per-episode
      sub-stage flags kept in RUN/cells/ (rows that share a model and a condition share the cell, across tables);
      Fig. 3: the attention measure (`train.attention_mass`) on scripted frames, RUN/fig3/;
   4. the table (`train.paper_report`): its section of docs/paper.md, docs/data/paper/<table>.{json,csv} and
@@ -256,8 +256,7 @@ class Runner:
         import jax
         import jax.numpy as jnp
         import numpy as np
-        import envs_mjx.tasks as tasks_lib
-        from train.evaluate import EvalConfig, episode_keys, make_rollout, touch_modes
+        from train.evaluate import EvalConfig, episode_keys, make_rollout, task_salt, touch_modes
         from train.main import setup_jax
         from train.trainer import load_policy
         setup_jax(self.args)
@@ -275,7 +274,7 @@ class Runner:
             self._rollouts[key] = make_rollout(env, lp.cfg, ecfg, lp.stats)
         rollout = self._rollouts[key]
         reached, diags = [], []
-        for keys, resets in episode_keys(ecfg.seed, tasks_lib.task_id(job.task), ecfg.episodes, ecfg.batch):
+        for keys, resets in episode_keys(ecfg.seed, task_salt(job.task), ecfg.episodes, ecfg.batch):
             r, d = jax.device_get(rollout(lp.params, keys, resets, jnp.float32(modes[job.condition.touch])))
             reached.append(np.asarray(r))
             diags.append(d)

@@ -121,6 +121,9 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
              "compute": policy.compute_to_json(compute), "norm_stats": stats.to_json(),
              "tokenizer": dataset.manifest.get("tokenizer", {}), "tasks": dataset.tasks,
              "stage_names": dataset.manifest.get("stage_names", {})}
+    if init_from is not None:  # provenance of a warm start or fine-tune: which checkpoint, which of its weights
+        extra["init_from"] = {"step": init_from.meta.get("step"), "sha256": init_from.meta.get("sha256"),
+                              "weights": init_from.weights}
     ckpt_dir = os.path.join(out, "ckpt")
     last = checkpoint.latest(ckpt_dir)
     if last is not None:

@@ -1,0 +1,26 @@
+"""train.failure_modes.classify on hand-built tracks with a known answer."""
+import numpy as np
+
+from train.failure_modes import classify
+
+
+def test_classify_known_tracks():
+    t = 5
+    cands = np.zeros((4, t, 2, 3))
+    cands[:, :, 1, 0] = 0.10  # candidate 1 sits 10 cm along x; candidate 0 at the origin
+    pads = np.full((4, t, 3), 0.5)
+    pads[0, 2] = [0.0, 0.0, 0.01]    # episode 0: 1 cm above the target (0) and grasped
+    pads[1, 3] = [0.10, 0.0, 0.005]  # episode 1: went to candidate 1, the target is 0
+    pads[2, 1] = [0.0, 0.015, 0.0]   # episode 2: reached the target 1.5 cm off in y, not held
+    pads[3, 4] = [0.04, 0.0, 0.03]   # episode 3: 5 cm from the target (3 cm above), 6.7 cm from candidate 1
+    pads[3, 0] = np.nan              # one step diverged
+    out = classify(np.array([True, False, False, False]), pads, cands, np.zeros(4, int), reach_m=0.02)
+    assert [out[c]["count"] for c in ("success", "wrong_object", "reached_not_held", "reached_none")] == [1, 1, 1, 1]
+    assert out["non_finite"] == 1
+    np.testing.assert_allclose(out["success"]["dz_mm_median"], 10.0)
+    np.testing.assert_allclose(out["reached_not_held"]["xy_mm_median"], 15.0)
+    np.testing.assert_allclose(out["reached_none"]["closest_to_target_mm_median"], 50.0)
+    np.testing.assert_allclose([out["reached_none"]["xy_mm_median"], out["reached_none"]["dz_mm_median"]], [40.0, 30.0])
+    # with the target named as candidate 1, episode 1 reached it and episode 0 went to the other one
+    out1 = classify(np.array([False, False, False, False]), pads, cands, np.ones(4, int), reach_m=0.02)
+    assert out1["reached_not_held"]["count"] == 1 and out1["wrong_object"]["count"] == 2

@@ -1,0 +1,148 @@
+"""Where a policy's first (grasp) stage fails: it went to another object, reached the right one and did not
+hold it, or reached none, measured in closed loop on the eval's episodes.
+
+For each episode the rollout records, every control step, the midpoint of the right gripper's two pads and the
+centres of the task's candidate objects (`CANDIDATES`: pick_place's cube, ball and bar; open_drawer's two
+handles; stamp's one handle), and which one the instruction names (`state.params["target"]`). An episode that
+misses the first stage is then
+
+  - `wrong_object`: the pads came within `reach_m` of another candidate and never of the named one;
+  - `reached_not_held`: the pads came within `reach_m` of the named object, but it was never grasped;
+  - `reached_none`: neither.
+
+(`wrong_object` needs a task with distractors: stamp has one handle.) Each class also gets the closest approach to
+the named object (min over steps of the pad-midpoint distance) and its horizontal / vertical parts: a policy that
+aims at the wrong spot and one that does not descend fail differently.
+
+    python -m train.failure_modes --model checkpoints/vanilla_sim_small --tasks pick_place open_drawer stamp \
+        --episodes 200 --json docs/data/learn/failure_modes.json
+
+Same episodes as `python -m train.main eval --eval-tasks T --episodes N --eval-seed S`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# task -> (kind, names): candidate objects the named target is one of ("body": body origins, "geom": geom centres)
+CANDIDATES = {
+    "pick_place": ("body", ("cube", "ball", "bar")),
+    "open_drawer": ("geom", ("handle0", "handle1")),
+    "stamp": ("geom", ("stamp_handle",)),  # the pads close on the handle
+}
+RIGHT_PADS = (2, 3)  # indices into `Handles.pad_geoms` (left a, left b, right a, right b)
+
+
+def make_probe(env, task: str):
+    """probe(state) -> {"pads": [3] right pad midpoint, "cands": [K, 3], "target": int32}: what one control step
+    records for the classification."""
+    if task not in CANDIDATES:
+        raise ValueError(f"failure_modes: no candidate objects for task {task!r}; known: {sorted(CANDIDATES)}")
+    kind, names = CANDIDATES[task]
+    h = env.h
+    ids = jnp.array([h.body(n) if kind == "body" else h.geom(n) for n in names])
+    pads = jnp.array([h.pad_geoms[i] for i in RIGHT_PADS])
+
+    def probe(state):
+        d = state.data
+        cands = (d.xpos if kind == "body" else d.geom_xpos)[ids]
+        target = state.params["target"] if len(names) > 1 else jnp.zeros((), jnp.int32)
+        return {"pads": d.geom_xpos[pads].mean(0), "cands": cands, "target": jnp.asarray(target, jnp.int32)}
+    return probe
+
+
+def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, target: np.ndarray,
+             reach_m: float = 0.02) -> dict:
+    """Failure classes of the episodes that miss the first stage.
+
+    first_stage [N] bool; pads [N, T, 3]; cands [N, T, K, 3]; target [N] (the named candidate). Returns the count
+    and share of each class (`success` and the three failures), and per class the medians of the closest approach
+    to the named object (mm) and of its horizontal and vertical parts at that step (`xy_mm`, `dz_mm`: pads above the
+    object > 0). Steps whose record is not finite (the physics diverged) are skipped; `non_finite` counts the
+    episodes with any."""
+    first_stage = np.asarray(first_stage, bool)
+    n, k = cands.shape[0], cands.shape[2]
+    delta = pads[:, :, None, :] - cands  # [N, T, K, 3]
+    dist = np.linalg.norm(delta, axis=-1)
+    finite = np.isfinite(dist)
+    dist = np.where(finite, dist, np.inf)
+    closest = dist.min(1)  # [N, K] closest approach to each candidate
+    rows = np.arange(n)
+    to_target = closest[rows, target]
+    others = np.where(np.arange(k)[None, :] == target[:, None], np.inf, closest).min(1)
+    t_star = dist[rows, :, target].argmin(1)
+    at = delta[rows, t_star, target]  # [N, 3] pads minus object at the closest step
+    xy, dz = np.linalg.norm(at[:, :2], axis=-1), at[:, 2]
+    reached_target, reached_other = to_target < reach_m, others < reach_m
+    classes = {
+        "success": first_stage,
+        "wrong_object": ~first_stage & ~reached_target & reached_other,
+        "reached_not_held": ~first_stage & reached_target,
+        "reached_none": ~first_stage & ~reached_target & ~reached_other,
+    }
+    med = lambda x, m: float(np.median(x[m]) * 1e3) if m.any() else None  # noqa: E731
+    out = {"episodes": n, "reach_m": reach_m, "non_finite": int((~finite.all((1, 2))).sum())}
+    for name, mask in classes.items():
+        ok = mask & np.isfinite(to_target)
+        out[name] = {"count": int(mask.sum()), "share": float(mask.mean()) if n else 0.0,
+                     "closest_to_target_mm_median": med(to_target, ok), "xy_mm_median": med(xy, ok),
+                     "dz_mm_median": med(dz, ok)}
+    return out
+
+
+def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,
+                  exec_steps: int = 4, reach_m: float = 0.02) -> dict:
+    """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
+    `train.main eval`, `train.evaluate.task_salt`), touch as sensed."""
+    import envs_mjx
+    from train.evaluate import EvalConfig, episode_keys, make_rollout, task_salt
+    from train.trainer import load_policy
+
+    lp = load_policy(model)
+    ecfg = EvalConfig(episodes=episodes, batch=min(batch, episodes), exec_steps=exec_steps, seed=seed)
+    out = {"model": model, "step": lp.meta["step"], "sha256": lp.meta["sha256"], "eval_seed": seed,
+           "exec_steps": exec_steps, "tasks": {}}
+    for task in tasks:
+        env = envs_mjx.make(task, image_size=lp.cfg.image_size)
+        rollout = make_rollout(env, lp.cfg, ecfg, lp.stats, compute=lp.compute, probe=make_probe(env, task))
+        parts = []
+        for keys, resets in episode_keys(ecfg.seed, task_salt(task), ecfg.episodes, ecfg.batch):
+            reached, _, rec = jax.device_get(rollout(lp.params, keys, resets, jnp.float32(1.0)))
+            parts.append((reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0]))
+        cat = [np.concatenate(x)[:episodes] for x in zip(*parts)]
+        out["tasks"][task] = classify(*cat, reach_m=reach_m)
+        print(f"[failure_modes] {task}: " + ", ".join(
+            f"{c} {v['count']}" for c, v in out["tasks"][task].items() if isinstance(v, dict)), flush=True)
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True)
+    p.add_argument("--tasks", nargs="+", default=list(CANDIDATES))
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--batch", type=int, default=100)
+    p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
+    p.add_argument("--exec-steps", type=int, default=4)
+    p.add_argument("--reach-mm", type=float, default=20.0)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    unknown = [t for t in a.tasks if t not in CANDIDATES]
+    if unknown:
+        p.error(f"--tasks {unknown}: no candidate objects defined; known: {sorted(CANDIDATES)}")
+    if a.episodes < 1 or a.batch < 1 or a.reach_mm <= 0:
+        p.error("--episodes and --batch must be >= 1 and --reach-mm > 0")
+    out = failure_modes(a.model, a.tasks, a.episodes, a.batch, a.seed, a.exec_steps, a.reach_mm / 1e3)
+    if a.json:
+        os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
