@@ -68,7 +68,9 @@ class TrainConfig:
 PRESETS = {
     "sim_small": {
         "pretrain": TrainConfig(steps=150, batch_size=16, lr=1e-3, warmup_steps=15, ckpt_every=50),
-        "finetune": TrainConfig(steps=100, batch_size=16, lr=5e-4, warmup_steps=10, ckpt_every=50, freeze_slow=True),
+        # lr 1e-4, not 5e-4: at 5e-4 the default run's 100 steps cost the shipped checkpoint 10-35 points of grasp
+        # (docs/results.md, "The default run"); the pretraining ended at 3e-5
+        "finetune": TrainConfig(steps=100, batch_size=16, lr=1e-4, warmup_steps=10, ckpt_every=50, freeze_slow=True),
     },
     "sim": {
         "pretrain": TrainConfig(steps=3000, batch_size=128, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000),
