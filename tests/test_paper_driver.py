@@ -15,18 +15,19 @@ def test_each_table_plans_its_rows_models_and_cells():
     jobs = paper.plan("table1", [0, 1, 2])
     trains = [j for j in jobs if j.kind == "train"]
     assert [j.kind for j in jobs[:2]] == ["demos", "pretrain"]
-    # Ex0 and Ex3 (headline) x 3 seeds, the baselines once; the grasped-start rows reuse Ex0 / Ex3 of seed 0
+    # Ex0 and Ex3 (headline) x 3 seeds, the baselines and Ex3 keeping the state token once; the grasped-start rows
+    # reuse Ex0 / Ex3 of seed 0
     assert sorted((j.model.name, j.seed) for j in trains) == sorted(
         [("finetune_Ex0", s) for s in range(3)] + [("finetune_Ex3", s) for s in range(3)]
-        + [("baseline_VTLA", 0), ("baseline_RDP", 0)])
+        + [("baseline_VTLA", 0), ("baseline_RDP", 0), ("finetune_Ex3_keep_state", 0)])
     evals = [j for j in jobs if j.kind == "eval"]
-    assert len(evals) == len(set(evals)) == 3 * 4 * 2 + 4 * 2 + 4 * 2
+    assert len(evals) == len(set(evals)) == 3 * 4 * 2 + 4 * 2 + 4 * 2 + 4
     for i, job in enumerate(jobs):  # every cell after its model's training
         if job.kind == "eval":
             assert any(j.kind == "train" and (j.model, j.seed) == (job.model, job.seed) for j in jobs[:i])
     assert {j.condition for j in evals if j.model.variant == "VTLA"} == {Condition(start="grasped")}
     t2 = [j for j in paper.plan("table2", [0, 1, 2]) if j.kind == "eval"]
-    assert len(t2) == 3 * 3 * 3 + 2 * 3  # Ex0, Ex3 w/ and w/o touch x 3 seeds; dropout and noise once
+    assert len(t2) == 3 * 3 * 3 + 3 * 3  # Ex0, Ex3 w/ and w/o touch x 3 seeds; dropout, noise, keep-state once
     assert {j.condition.sensor_noise for j in t2} == {0.0, 0.5}
     t3 = paper.plan("table3", [0])
     assert {j.model.variant for j in t3 if j.kind == "train"} == {f"Ex{i}" for i in range(8)}
@@ -100,6 +101,31 @@ def test_runner_finds_finished_stages_and_cells(tmp_path):
     assert not other.done(cell)  # other eval settings: another cell
     _fake_stage(run, "finetune_Ex3", 0, 6)
     assert not runner.done(cell)  # a retrained model: its cells are evaluated again
+
+
+def test_a_model_with_overrides_trains_apart_with_its_set(tmp_path):
+    """Ex3 with keep_state_in_contact (a row beyond the paper) gets its own stage folder, cells and `--set`, so it
+    never reuses the plain Ex3's checkpoint; a model with overrides and no tag (or a tag and none) is refused."""
+    from train.paper_tables import EX3_KEEP_STATE, TABLE2
+    run = str(tmp_path / "run")
+    os.makedirs(run)
+    runner = paper.Runner(paper.parse_args(["table2", "--run", run, "--finetune-steps", "5", "--pretrained", run]))
+    plain = Model("finetune", "Ex3")
+    assert runner.stage_dir(EX3_KEEP_STATE, 1) == os.path.join(run, "seed1", "keep_state", "finetune_Ex3")
+    assert runner.stage_dir(plain, 1) == os.path.join(run, "seed1", "finetune_Ex3")
+    _fake_stage(run, "finetune_Ex3", 0, 5)
+    assert runner.done(paper.Job("train", plain, 0)) and not runner.done(paper.Job("train", EX3_KEEP_STATE, 0))
+    calls = []
+    runner._main = lambda argv, seconds_left: calls.append(argv)
+    runner.demo_tasks = lambda: ["stamp"]
+    runner._train(paper.Job("train", EX3_KEEP_STATE, 0), None)
+    argv = calls[0]
+    assert argv[argv.index("--run") + 1] == os.path.join(run, "seed0", "keep_state")
+    assert argv[argv.index("--set") + 1] == "keep_state_in_contact=true" and argv[argv.index("--variant") + 1] == "Ex3"
+    assert "Ex3+state" in {r.key for r in TABLE2.rows} and ("Ex3+state", "Ex3") in TABLE2.comparisons
+    for bad in (dict(sets=("x=1",)), dict(tag="t")):
+        with pytest.raises(ValueError, match="go together"):
+            Model("finetune", "Ex3", **bad)
 
 
 def fake_cells(table, rates: dict, episodes=40, seeds=(0,), seed=0):

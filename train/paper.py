@@ -147,7 +147,12 @@ class Runner:
 
     # where things are
     def stage_dir(self, model: Model, seed: int) -> str:
-        return os.path.join(self.run_dir, f"seed{seed}", model.name)
+        """RUN/seed<S>/<kind>_<variant>; a model with overrides (`Model.tag`) in RUN/seed<S>/<tag>/ (train.main
+        names the stage folder by the variant alone)."""
+        seed_dir = os.path.join(self.run_dir, f"seed{seed}")
+        if model.tag:
+            return os.path.join(seed_dir, model.tag, f"{model.kind}_{model.variant}")
+        return os.path.join(seed_dir, model.name)
 
     def checkpoint_id(self, model: Model, seed: int) -> dict | None:
         """{"step", "sha256"} of the stage's latest checkpoint (None before it has one)."""
@@ -228,9 +233,11 @@ class Runner:
 
     def _train(self, job, seconds_left):
         if job.model.kind == "finetune":  # on the demos of every task there
-            self._main(["finetune", "--run", os.path.join(self.run_dir, f"seed{job.seed}"), "--demos", self.demos,
-                        "--tasks", *self.demo_tasks(), "--init", self.pretrained, "--variant", job.model.variant,
-                        "--seed", str(job.seed), "--steps", str(self.steps["finetune"])] + self._batch(), seconds_left)
+            sets = ["--set", *job.model.sets] if job.model.sets else []
+            self._main(["finetune", "--run", os.path.dirname(self.stage_dir(job.model, job.seed)), "--demos",
+                        self.demos, "--tasks", *self.demo_tasks(), "--init", self.pretrained, "--variant",
+                        job.model.variant, "--seed", str(job.seed), "--steps", str(self.steps["finetune"])]
+                       + sets + self._batch(), seconds_left)
             return
         from train import sharding
         from train.config import preset

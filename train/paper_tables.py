@@ -22,10 +22,16 @@ class Model:
 
     kind: str
     variant: str
+    sets: tuple[str, ...] = ()  # model-config overrides of the fine-tune (`train.main --set`), beyond the paper
+    tag: str = ""  # names a model with `sets` apart from the plain variant (its folder and cells)
+
+    def __post_init__(self):
+        if bool(self.sets) != bool(self.tag):
+            raise ValueError(f"Model {self.kind} {self.variant}: `sets` {self.sets} and `tag` {self.tag!r} go together")
 
     @property
     def name(self) -> str:
-        return f"{self.kind}_{self.variant}"
+        return f"{self.kind}_{self.variant}" + (f"_{self.tag}" if self.tag else "")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +69,11 @@ def _finetune(variant: str) -> Model:
     return Model("finetune", variant)
 
 
+# Ex3 with the state token kept beside the tactile one as the active query in contact (not the paper's switch): on
+# the default run it kept all of the pretrained skill where the switch lost some (docs/results.md)
+EX3_KEEP_STATE = Model("finetune", "Ex3", ("keep_state_in_contact=true",), "keep_state")
+
+
 VANILLA = Condition(touch="none")
 GRASPED = Condition(start="grasped")
 
@@ -77,6 +88,7 @@ TABLE1 = Table(
         Row("Ex0@grasped", "vanilla VLA, grasped start (beyond the paper)", _finetune("Ex0"),
             Condition(start="grasped", touch="none")),
         Row("Ex3@grasped", "AT-VLA, grasped start (beyond the paper)", _finetune("Ex3"), GRASPED),
+        Row("Ex3+state", "AT-VLA, state token kept in contact (beyond the paper)", EX3_KEEP_STATE, Condition()),
     ),
     comparisons=(("Ex3", "Ex0"), ("Ex3", "VTLA"), ("Ex3", "RDP"), ("Ex3@grasped", "VTLA"), ("Ex3@grasped", "RDP"),
                  ("Ex3@grasped", "Ex0@grasped")),
@@ -107,8 +119,10 @@ TABLE2 = Table(
             Condition(touch="dropout")),
         Row("Ex3-noise", f"AT-VLA, sensor noise {SENSOR_NOISE:g} N (beyond the paper)", _finetune("Ex3"),
             Condition(sensor_noise=SENSOR_NOISE)),
+        Row("Ex3+state", "AT-VLA, state token kept in contact (beyond the paper)", EX3_KEEP_STATE, Condition()),
     ),
-    comparisons=(("Ex3-zeros", "Ex0"), ("Ex3", "Ex3-zeros"), ("Ex3-dropout", "Ex3"), ("Ex3-noise", "Ex3")),
+    comparisons=(("Ex3-zeros", "Ex0"), ("Ex3", "Ex3-zeros"), ("Ex3-dropout", "Ex3"), ("Ex3-noise", "Ex3"),
+                 ("Ex3+state", "Ex3")),
     paper={
         "GO-1": {"pick_place": 1.0, "open_drawer": 0.93, "stamp": 0.13, "avg": 0.68},
         "pi0.5": {"pick_place": 1.0, "open_drawer": 0.93, "stamp": 0.20, "avg": 0.70},
