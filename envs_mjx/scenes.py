@@ -31,6 +31,14 @@ FIELDS = ("images", "instruction", "privileged", "state")
 ALONG = ("reset", "trajectory")
 
 
+def scene_key(seed: int, task: str, i):
+  """The reset key of scene i (an int or a traced int32) of `task`: fold_in(fold_in(PRNGKey(seed), task id), i)."""
+  import jax
+
+  import envs_mjx.tasks as tasks_lib
+  return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), tasks_lib.task_id(task)), i)
+
+
 def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int = 256,
                   progress: bool = True, along: str = "reset", horizon: int = 200) -> dict:
   """The observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time: at reset, or
@@ -39,7 +47,6 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
   from tqdm import tqdm
 
   import envs_mjx
-  import envs_mjx.tasks as tasks_lib
   from envs_mjx.rollout import episode, to_uint8
 
   if n < 1 or chunk < 1 or horizon < 1:
@@ -47,13 +54,12 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
   if along not in ALONG:
     raise ValueError(f"render_scenes: along={along!r}: expected one of {ALONG}")
   env = envs_mjx.make(task, image_size=image_size)
-  base = jax.random.fold_in(jax.random.PRNGKey(seed), tasks_lib.task_id(task))
 
   def fields(obs):
     return {**{k: obs[k] for k in FIELDS if k != "images"}, "images": to_uint8(obs["images"])}
 
   def scene(i):
-    key = jax.random.fold_in(base, i)
+    key = scene_key(seed, task, i)
     if along == "reset":
       return fields(env.reset(key).obs)
     # the reset key is demo i's; the time comes from a key of its own, so the layout matches the reset scene

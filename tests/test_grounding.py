@@ -191,3 +191,20 @@ def test_scenes_default_to_half_the_batch_and_never_zero(data, tmp_path):
         args = parse_args(["pretrain", "--run", str(tmp_path / "r"), "--demos", demos, "--tasks", "stamp",
                            "--scenes", scenes, "--batch", str(batch)])
         assert _tcfg(args, "pretrain", None).grounding_batch == want
+
+
+def test_grounding_scenes_are_not_the_eval_episodes():
+    """The shipped checkpoint's grounding scenes (envs_mjx.scenes --seed 1000) and the eval's episodes (eval seed
+    1000) share a seed: their reset keys, and the layout keys drawn from them, must still differ for every task."""
+    import jax
+
+    from envs_mjx.scenes import scene_key
+    from envs_mjx.tasks import TASK_NAMES
+    from train.evaluate import episode_keys, task_salt
+
+    layout = jax.vmap(lambda k: jax.random.split(k, 3)[0])  # the key `Env.episode_params` samples the layout from
+    for task in TASK_NAMES:
+        scenes = np.asarray(jax.vmap(lambda i: scene_key(1000, task, i))(np.arange(4096)))
+        (_, resets), = episode_keys(1000, task_salt(task), 256, 256)
+        for a, b in ((scenes, np.asarray(resets)), (np.asarray(layout(scenes)), np.asarray(layout(resets)))):
+            assert not {tuple(x) for x in a} & {tuple(x) for x in b}, task
