@@ -38,7 +38,8 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     figure (success per sub-stage with CIs, per model; train/eval_figure.py) goes to `out/summary.png`."""
     policies = [(p, with_compute(load_policy(p), compute)) for p in paths]
     evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({lp.cfg.variant})", "path": p,
-              "variant": lp.cfg.variant, "config": lp.cfg.name, "train_steps": lp.meta["step"], "tasks": {}}
+              "variant": lp.cfg.variant, "config": lp.cfg.name, "train_steps": lp.meta["step"],
+              **({"compute": list(compute)} if compute else {}), "tasks": {}}
              for p, lp in policies]
     modes_of = [{m: k for m, k in touch_modes(lp.cfg, ecfg).items() if touch is None or m in touch or m == "none"}
                 for _, lp in policies]
