@@ -21,6 +21,7 @@ def test_classify_known_tracks():
     np.testing.assert_allclose(out["reached_not_held"]["xy_mm_median"], 15.0)
     np.testing.assert_allclose(out["reached_none"]["closest_to_target_mm_median"], 50.0)
     np.testing.assert_allclose([out["reached_none"]["xy_mm_median"], out["reached_none"]["dz_mm_median"]], [40.0, 30.0])
+    assert out["reached_none"]["t_closest_median"] == 1.0 and out["success"]["t_closest_median"] == 0.5
     # with the target named as candidate 1, episode 1 reached it and episode 0 went to the other one
     out1 = classify(np.array([False, False, False, False]), pads, cands, np.ones(4, int), reach_m=0.02)
     assert out1["reached_not_held"]["count"] == 1 and out1["wrong_object"]["count"] == 2

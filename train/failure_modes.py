@@ -63,10 +63,11 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
     first_stage [N] bool; pads [N, T, 3]; cands [N, T, K, 3]; target [N] (the named candidate). Returns the count
     and share of each class (`success` and the three failures), and per class the medians of the closest approach
     to the named object (mm) and of its horizontal and vertical parts at that step (`xy_mm`, `dz_mm`: pads above the
-    object > 0). Steps whose record is not finite (the physics diverged) are skipped; `non_finite` counts the
+    object > 0), and when it came (`t_closest_median`, a fraction of the episode: near 1, the episode ran out). Steps
+    whose record is not finite (the physics diverged) are skipped; `non_finite` counts the
     episodes with any."""
     first_stage = np.asarray(first_stage, bool)
-    n, k = cands.shape[0], cands.shape[2]
+    n, t, k = cands.shape[:3]
     delta = pads[:, :, None, :] - cands  # [N, T, K, 3]
     dist = np.linalg.norm(delta, axis=-1)
     finite = np.isfinite(dist)
@@ -91,7 +92,8 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
         ok = mask & np.isfinite(to_target)
         out[name] = {"count": int(mask.sum()), "share": float(mask.mean()) if n else 0.0,
                      "closest_to_target_mm_median": med(to_target, ok), "xy_mm_median": med(xy, ok),
-                     "dz_mm_median": med(dz, ok)}
+                     "dz_mm_median": med(dz, ok),
+                     "t_closest_median": float(np.median(t_star[ok] / max(t - 1, 1))) if ok.any() else None}
     return out
 
 
