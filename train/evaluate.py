@@ -195,18 +195,21 @@ def episode_keys(seed: int, task_index: int, episodes: int, batch: int, demo_see
     return [(policy_keys[i:i + batch], resets[i:i + batch]) for i in range(0, policy_keys.shape[0], batch)]
 
 
+def run_episodes(rollout, params, task_index: int, ecfg: EvalConfig, keep: float, progress=None) -> tuple:
+    """`rollout`'s outputs (numpy) over the `ecfg.episodes` episodes of one task (`episode_keys`), in batches of
+    `ecfg.batch`, concatenated along episodes and cut to `ecfg.episodes` (the pad of the last batch dropped)."""
+    parts = []
+    for keys, resets in episode_keys(ecfg.seed, task_index, ecfg.episodes, ecfg.batch, ecfg.demo_seed):
+        parts.append(jax.device_get(rollout(params, keys, resets, jnp.float32(keep))))
+        if progress is not None:
+            progress.update(keys.shape[0])
+    return jax.tree.map(lambda *x: np.concatenate(x)[:ecfg.episodes], *parts)
+
+
 def evaluate_task(rollout, params, env, task_index: int, ecfg: EvalConfig, modes: dict, progress=None) -> dict:
     """{mode: summary} over `ecfg.episodes` episodes of one task (same episodes for every mode)."""
     out = {}
     for mode, keep in modes.items():
-        reached, diags = [], []
-        for keys, resets in episode_keys(ecfg.seed, task_index, ecfg.episodes, ecfg.batch, ecfg.demo_seed):
-            r, d = jax.device_get(rollout(params, keys, resets, jnp.float32(keep)))
-            reached.append(r)
-            diags.append(d)
-            if progress is not None:
-                progress.update(keys.shape[0])
-        reached = np.concatenate(reached)[:ecfg.episodes]
-        diag = {k: np.concatenate([d[k] for d in diags])[:ecfg.episodes] for k in diags[0]}
+        reached, diag = run_episodes(rollout, params, task_index, ecfg, keep, progress)
         out[mode] = summarize(reached, env.stage_names, diag)
     return out

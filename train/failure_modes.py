@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -102,7 +101,7 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
     """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
     `train.main eval`, `train.evaluate.task_salt`), touch as sensed."""
     import envs_mjx
-    from train.evaluate import EvalConfig, episode_keys, make_rollout, task_salt
+    from train.evaluate import EvalConfig, make_rollout, run_episodes, task_salt
     from train.trainer import load_policy
 
     lp = load_policy(model)
@@ -112,12 +111,8 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
     for task in tasks:
         env = envs_mjx.make(task, image_size=lp.cfg.image_size)
         rollout = make_rollout(env, lp.cfg, ecfg, lp.stats, compute=lp.compute, probe=make_probe(env, task))
-        parts = []
-        for keys, resets in episode_keys(ecfg.seed, task_salt(task), ecfg.episodes, ecfg.batch):
-            reached, _, rec = jax.device_get(rollout(lp.params, keys, resets, jnp.float32(1.0)))
-            parts.append((reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0]))
-        cat = [np.concatenate(x)[:episodes] for x in zip(*parts)]
-        out["tasks"][task] = classify(*cat, reach_m=reach_m)
+        reached, _, rec = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
+        out["tasks"][task] = classify(reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0], reach_m=reach_m)
         print(f"[failure_modes] {task}: " + ", ".join(
             f"{c} {v['count']}" for c, v in out["tasks"][task].items() if isinstance(v, dict)), flush=True)
     return out

@@ -149,10 +149,7 @@ class Runner:
     def stage_dir(self, model: Model, seed: int) -> str:
         """RUN/seed<S>/<kind>_<variant>; a model with overrides (`Model.tag`) in RUN/seed<S>/<tag>/ (train.main
         names the stage folder by the variant alone)."""
-        seed_dir = os.path.join(self.run_dir, f"seed{seed}")
-        if model.tag:
-            return os.path.join(seed_dir, model.tag, f"{model.kind}_{model.variant}")
-        return os.path.join(seed_dir, model.name)
+        return os.path.join(self.run_dir, f"seed{seed}", model.tag, f"{model.kind}_{model.variant}")
 
     def checkpoint_id(self, model: Model, seed: int) -> dict | None:
         """{"step", "sha256"} of the stage's latest checkpoint (None before it has one)."""
@@ -260,10 +257,8 @@ class Runner:
         return GraspedStart(env) if condition.start == "grasped" else env
 
     def _eval(self, job, seconds_left):
-        import jax
-        import jax.numpy as jnp
         import numpy as np
-        from train.evaluate import EvalConfig, episode_keys, make_rollout, task_salt, touch_modes
+        from train.evaluate import EvalConfig, make_rollout, run_episodes, task_salt, touch_modes
         from train.main import setup_jax
         from train.trainer import load_policy
         setup_jax(self.args)
@@ -280,13 +275,8 @@ class Runner:
         if key not in self._rollouts:  # one compile serves every seed and touch mode of a config and task
             self._rollouts[key] = make_rollout(env, lp.cfg, ecfg, lp.stats)
         rollout = self._rollouts[key]
-        reached, diags = [], []
-        for keys, resets in episode_keys(ecfg.seed, task_salt(job.task), ecfg.episodes, ecfg.batch):
-            r, d = jax.device_get(rollout(lp.params, keys, resets, jnp.float32(modes[job.condition.touch])))
-            reached.append(np.asarray(r))
-            diags.append(d)
-        reached = np.concatenate(reached)[: ecfg.episodes]
-        diag = {k: float(np.mean(np.concatenate([np.asarray(d[k]) for d in diags])[: ecfg.episodes])) for k in diags[0]}
+        reached, diags = run_episodes(rollout, lp.params, task_salt(job.task), ecfg, modes[job.condition.touch])
+        diag = {k: float(np.mean(v)) for k, v in diags.items()}
         self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
                           "condition": dataclasses.asdict(job.condition), "train_step": lp.meta["step"],
                           "stage_names": list(env.stage_names), "reached": reached.astype(int).tolist(),
