@@ -172,10 +172,15 @@ def init_from_pretrained(key, cfg: Config, pretrained) -> tuple[dict, dict]:
     return jax.tree.unflatten(treedef, leaves), report
 
 
-def trainable_mask(params, freeze_slow: bool):
-    """Pytree of Python bools like `params`: False under params["slow"] when `freeze_slow`, and always under
-    params["fixed"] (constants fitted to data, e.g. the RDP baseline's PCA)."""
+def trainable_mask(params, freeze_slow: bool, only: tuple[str, ...] = ()):
+    """Pytree of Python bools like `params`: False under params["slow"] when `freeze_slow`, always under
+    params["fixed"] (constants fitted to data, e.g. the RDP baseline's PCA), and, when `only` names path prefixes
+    (e.g. ("expert/",)), everywhere outside them."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(params)
     names = [jax.tree_util.keystr(p, simple=True, separator="/") for p, _ in flat]
-    flags = [not (n.startswith(FIXED_PREFIX) or (freeze_slow and n.startswith(SLOW_PREFIX))) for n in names]
+    if only and not any(n.startswith(o) for n in names for o in only):
+        raise ValueError(f"train only {list(only)}: no param path starts with them (the top level has "
+                         f"{sorted(params)})")
+    flags = [not (n.startswith(FIXED_PREFIX) or (freeze_slow and n.startswith(SLOW_PREFIX))
+                  or (only and not n.startswith(tuple(only)))) for n in names]
     return jax.tree.unflatten(treedef, flags)

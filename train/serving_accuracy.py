@@ -2,10 +2,13 @@
 
     python -m train.serving_accuracy --model checkpoints/vanilla_sim_small --demos runs/acc_demos --obs 256
     python -m train.serving_accuracy --model checkpoints/vanilla_sim_small            # random valid inputs
+    python -m train.serving_accuracy --model T --student runs/distill1 --demos D     # + a distilled student's rows
 
 The checkpoint's weights (its EMA when it has one) and normalization stats (the state is normalized as the eval
 does; the actions come out normalized, so errors are in units of the action std). With `--demos`, the observations
 are demo frames (`DemoDataset.sample`, the slow and fast inputs of the same frame); without, random valid inputs.
+`--student` (a `train.distill` checkpoint of the same config) adds its rows, served as its checkpoint says (its
+few Euler steps), in f32 and bf16, against the model's references on the same noise.
 """
 from __future__ import annotations
 
@@ -38,6 +41,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m train.serving_accuracy", description=__doc__.splitlines()[0])
     p.add_argument("--model", required=True, help="checkpoint or stage folder")
     p.add_argument("--demos", default=None, help="demo folder (envs_mjx.generate); default: random valid inputs")
+    p.add_argument("--student", default=None, help="a distilled student of --model (python -m train.distill)")
     acc.add_common_args(p)
     args = p.parse_args(argv)
     import jax
@@ -49,7 +53,16 @@ def main(argv=None) -> int:
         batches, inputs = demo_batches(args.demos, lp, args.obs, args.batch, args.seed), f"demo frames of {args.demos}"
     else:
         batches, inputs = acc.random_batches(lp.cfg, args.obs, args.batch, args.seed), "random observations"
-    result = acc.measure(lp.params, lp.cfg, batches, jax.random.key(args.seed + 1), acc.selected(args.options))
+    others = {}
+    if args.student:
+        st = load_policy(args.student)
+        if st.cfg != lp.cfg:
+            raise SystemExit(f"--student {args.student}: its model config differs from --model's")
+        name = f"student {st.compute.euler_steps or st.cfg.flow_steps} step(s)"
+        fields = {"euler_steps": st.compute.euler_steps}
+        others = {f"f32 {name}": (st.params, fields), f"bf16 {name}": (st.params, {**fields, "dtype": "bfloat16"})}
+    result = acc.measure(lp.params, lp.cfg, batches, jax.random.key(args.seed + 1), acc.selected(args.options),
+                         others=others)
     acc.write_report(result, args.json or "serving_accuracy.json", model=f"{args.model} (step {lp.meta['step']}, "
                      f"{lp.weights} weights, {lp.cfg.name} {lp.cfg.variant})", inputs=inputs)
     return 0

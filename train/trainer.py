@@ -94,7 +94,8 @@ def load_policy(path: str, weights: str = "auto") -> LoadedPolicy:
 def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDataset, mesh, *,
                 init_from: LoadedPolicy | None = None, until: int | None = None, progress: bool = True,
                 desc: str = "train", max_seconds: float | None = None, grounding=None,
-                compute: policy.Compute = policy.COMPUTE) -> tuple[TrainState, NormStats]:
+                compute: policy.Compute = policy.COMPUTE, loss_fn=None, train_only: tuple[str, ...] = (),
+                extra_meta: dict | None = None) -> tuple[TrainState, NormStats]:
     """Train `cfg` on `dataset` for `tcfg.steps` (resuming from `out/ckpt` when present).
 
     `init_from`: pretrained weights copied into every matching leaf (new tactile/gate leaves fresh) and
@@ -104,6 +105,9 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     them) for the privileged probe's co-training. `until` stops early after that step (the schedule stays
     tcfg.steps); so does `max_seconds` of training wall time (then the checkpoint is saved and a later call with the same arguments resumes). A non-finite loss stops
     training with `NonFiniteLoss` naming the step and the batch's episodes (nothing of that state is saved).
+    `loss_fn(params, batch, key) -> (loss, metrics)` replaces the model's loss (e.g. `train.distill`'s);
+    `train_only`: param-path prefixes, the only leaves trained (empty: all but the frozen ones); `extra_meta`: more
+    fields for the checkpoint's meta.extra.
     """
     sharding.check_batch_size(tcfg.batch_size, mesh)
     os.makedirs(out, exist_ok=True)
@@ -114,13 +118,13 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
         params, report = policy.init_from_pretrained(k_init, cfg, init_from.params)
     else:
         params, report = policy.init_params(k_init, cfg), None
-    trainable = policy.trainable_mask(params, tcfg.freeze_slow)
+    trainable = policy.trainable_mask(params, tcfg.freeze_slow, train_only)
     optimizer = adamw(tcfg.adamw(), trainable)
     state = TrainState.create(params, optimizer, k_state, ema=tcfg.ema_decay > 0)
     extra = {"model_config": policy.config_to_json(cfg), "train_config": dataclasses.asdict(tcfg),
              "compute": policy.compute_to_json(compute), "norm_stats": stats.to_json(),
              "tokenizer": dataset.manifest.get("tokenizer", {}), "tasks": dataset.tasks,
-             "stage_names": dataset.manifest.get("stage_names", {})}
+             "stage_names": dataset.manifest.get("stage_names", {}), **(extra_meta or {})}
     if init_from is not None:  # provenance of a warm start or fine-tune: which checkpoint, which of its weights
         extra["init_from"] = {"step": init_from.meta.get("step"), "sha256": init_from.meta.get("sha256"),
                               "weights": init_from.weights}
@@ -151,7 +155,7 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
     state = sharding.put_replicated(state, mesh)
     if start >= stop:
         return state, stats
-    step_fn = make_train_step(functools.partial(policy.loss, cfg=cfg, compute=compute), optimizer, mesh, trainable,
+    step_fn = make_train_step(loss_fn or functools.partial(policy.loss, cfg=cfg, compute=compute), optimizer, mesh, trainable,
                               augment=tcfg.augment(), ema_decay=tcfg.ema_decay)
     if tcfg.grounding_batch and (grounding is None or not cfg.aux_privileged):
         raise ValueError(f"grounding_batch={tcfg.grounding_batch} needs a scenes source and a model with the "

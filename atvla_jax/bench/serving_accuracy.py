@@ -66,20 +66,25 @@ def errors(actions, reference) -> dict:
             "reference_std": float(reference.std())}
 
 
-def measure(params: dict, cfg, batches: list[dict], key, options: dict = OPTIONS, progress: bool = True) -> dict:
+def measure(params: dict, cfg, batches: list[dict], key, options: dict = OPTIONS, progress: bool = True,
+            others: dict | None = None) -> dict:
     """The accuracy table of `options` (name -> Compute fields) on `batches`: {"rows": [{option, compute, errors vs
-    each reference, seconds}], "n_obs"}. The references are computed first."""
+    each reference, seconds}], "n_obs"}. The references are computed first. `others` (name -> (params, Compute
+    fields)) adds rows of other weights of the same config, e.g. a distilled few-step student, against the same
+    references of `params`."""
     import jax
 
     from atvla_jax.config import Compute
 
     keys = list(jax.random.split(key, len(batches)))
-    names = [n for n in REFERENCES if n in options] + [n for n in options if n not in REFERENCES]
+    runs = {n: (params, options[n]) for n in REFERENCES if n in options}
+    runs.update({n: (params, f) for n, f in options.items() if n not in REFERENCES})
+    runs.update(others or {})
     acts, rows = {}, []
-    for name in names:
+    for name, (weights, fields) in runs.items():
         t0 = time.perf_counter()
-        compute = Compute(**options[name])
-        acts[name] = option_actions(params, cfg, batches, keys, compute)
+        compute = Compute(**fields)
+        acts[name] = option_actions(weights, cfg, batches, keys, compute)
         row = {"option": name, "compute": dataclasses.asdict(compute), "seconds": time.perf_counter() - t0,
                "vs": {ref: errors(acts[name], acts[ref]) for ref in REFERENCES if ref in acts}}
         rows.append(row)
@@ -87,7 +92,7 @@ def measure(params: dict, cfg, batches: list[dict], key, options: dict = OPTIONS
             print(f"[serving_accuracy] {name:26s} " + "  ".join(
                 f"vs {r}: max {e['max']:.4f} mean {e['mean']:.5f}" for r, e in row["vs"].items())
                   + f"  ({row['seconds']:.1f} s)", flush=True)
-    return {"n_obs": int(acts[names[0]].shape[0]), "rows": rows}
+    return {"n_obs": int(acts[next(iter(runs))].shape[0]), "rows": rows}
 
 
 def format_table(result: dict) -> str:
