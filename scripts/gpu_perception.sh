@@ -16,9 +16,11 @@ for px in 32 64; do
     --out "$RUN/held_$px" > "$RUN/scenes_held_$px.log" 2>&1 &
 done
 wait; stamp scenes
+# the trainings get what is left of BUDGET (560 s) for this call; each JSON is rewritten after every eval row
+PERC_T=${PERC_T:-$(( ${BUDGET:-560} - ($(date +%s) - T0) - 20 ))}; echo "perception time box: $PERC_T s" | tee -a "$OUT_DIR/timings.txt"
 run() {  # name px extra --set args
   local name=$1 px=$2; shift 2
-  timeout "${PERC_T:-400}" python -m train.perception --scenes "$RUN/train_$px" --heldout "$RUN/held_$px" --tasks "$TASK" \
+  timeout "$PERC_T" python -m train.perception --scenes "$RUN/train_$px" --heldout "$RUN/held_$px" --tasks "$TASK" \
     --steps "${STEPS:-4000}" --batch "${BATCH:-256}" --eval-every 500 --set image_size=$px "$@" \
     --json "$OUT_DIR/perception_$name.json" > "$RUN/perc_$name.log" 2>&1
 }

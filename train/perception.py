@@ -52,9 +52,10 @@ def frame_batch(frames: dict, rng: np.random.Generator, n: int, mean, std) -> di
 
 
 def run(cfg, train_frames: dict, heldout: dict, *, steps: int, batch: int, lr: float = 1e-3, seed: int = 0,
-        eval_every: int = 250, eval_frames: int = 256, progress: bool = True) -> list[dict]:
+        eval_every: int = 250, eval_frames: int = 256, progress: bool = True, on_row=None) -> list[dict]:
     """Train the slow stream + probe on `train_frames` (flat frame dicts); rows of the errors on a fixed sample
-    of the training frames and of each held-out frame dict of `heldout` {name: frames} every `eval_every`."""
+    of the training frames and of each held-out frame dict of `heldout` {name: frames} every `eval_every`.
+    `on_row(rows)` is called after every row (e.g. to write them, so a run cut off by a time limit keeps them)."""
     from train.normalization import STD_FLOOR
     priv = train_frames["privileged"]
     mean, std = priv.mean(0).astype(np.float32), np.maximum(priv.std(0), STD_FLOOR).astype(np.float32)
@@ -83,6 +84,8 @@ def run(cfg, train_frames: dict, heldout: dict, *, steps: int, batch: int, lr: f
             for name, b in fixed.items():
                 row.update({f"{name}_{k}": round(float(v), 2) for k, v in measure(params, b).items()})
             rows.append(row)
+            if on_row is not None:
+                on_row(rows)
             if progress:
                 print(json.dumps(row), flush=True)
         if s == steps:
@@ -147,13 +150,16 @@ def main(argv=None) -> int:
           f"{train_frames['privileged'].shape[0]} training frames ({'demos' if a.demos else ''}"
           f"{' + ' if a.demos and a.scenes else ''}{'scenes' if a.scenes else ''}) / {n_held} held-out "
           f"{'scenes' if is_scenes(a.heldout) else 'episodes'} of {tasks}", flush=True)
-    rows = run(cfg, train_frames, heldout_sets, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
-               eval_every=a.eval_every)
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"config": cfg.name, "set": a.set, "demos": a.demos, "scenes": a.scenes,
-                       "heldout": a.heldout, "tasks": tasks, "frames": int(train_frames["privileged"].shape[0]), "steps": a.steps, "batch": a.batch, "lr": a.lr,
-                       "rows": rows}, f, indent=1)
+    def write(rows):  # after every row: a run stopped by a time limit keeps what it measured
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump({"config": cfg.name, "set": a.set, "demos": a.demos, "scenes": a.scenes,
+                           "heldout": a.heldout, "tasks": tasks, "frames": int(train_frames["privileged"].shape[0]),
+                           "steps": a.steps, "batch": a.batch, "lr": a.lr, "finished": rows[-1]["step"] == a.steps,
+                           "rows": rows}, f, indent=1)
+
+    run(cfg, train_frames, heldout_sets, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
+        eval_every=a.eval_every, on_row=write)
     return 0
 
 
