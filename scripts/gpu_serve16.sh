@@ -4,8 +4,8 @@
 #  1. fast_stream_study --variants serving: in one process, the fast stream with fori_loop + CUDA graphs incl. while
 #     (the fastest settings of 2026-12-15) as baseline, then fused, int8, fused + int8, fewer Euler steps, and the
 #     cuDNN attention (never run on a GPU since its mask fix); a short profile of each (FS_PROFILE calls);
-#  2. serve_bench go1 bf16 batch 1 with the fastest 5-step variant of 1 (the "after" table: slow, fast, apply,
-#     floors, peak memory);
+#  2. serve_bench go1 bf16 batch 1 with the fastest variant of 1 at SB_STEPS Euler steps (default 5; 1 for a distilled
+#     student) (the "after" table: slow, fast, apply, floors, peak memory);
 #  3. serve_bench go1 bf16 batch 1 baseline with the same CUDA-graph flags (the "before" table, same card).
 # Run with: run(command="bash scripts/gpu_serve16.sh", carry=[".whl"]).
 source scripts/gpu_setup.sh || exit 1
@@ -15,11 +15,13 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card
 [ "${FS_T:-230}" = 0 ] || timeout ${FS_T:-230} python3 -m atvla_jax.bench.fast_stream_study --config go1 --device gpu \
   --dtype bf16 --iters 100 --profile ${FS_PROFILE:-3} --variants serving --json $OUT/fast_stream_study_serving.json \
   2>&1 | grep -v warp >> $LOG; tail -16 $LOG
-# the fastest variant that keeps the config's 5 Euler steps (fewer steps change the sampler: their accuracy is separate)
+# the fastest variant with SB_STEPS Euler steps (default: the config's 5; 1 = the cost of a distilled 1-step student,
+# train.distill, whose accuracy is measured on CPU: docs/performance.md)
 [ -n "${SB_ARGS+x}" ] || SB_ARGS=$(python3 -c "import json, shlex, sys
-r = json.load(open(sys.argv[1])); rows = [x for x in r['rows'] if 'p50_ms' in x and x['euler_steps'] == r['flow_steps']]
+r = json.load(open(sys.argv[1])); n = int(sys.argv[2]) or r['flow_steps']
+rows = [x for x in r['rows'] if 'p50_ms' in x and x['euler_steps'] == n]
 print(shlex.join(min(rows, key=lambda x: x['p50_ms'])['serve_bench_args']) if rows else 'NONE')" \
-  $OUT/fast_stream_study_serving.json 2>/dev/null || echo NONE)
+  $OUT/fast_stream_study_serving.json ${SB_STEPS:-0} 2>/dev/null || echo NONE)
 [ "$SB_ARGS" != NONE ] || SB_ARGS="--fuse-expert --expert-weights int8 --xla-flags='$GRAPHS'"
 echo "serve_bench go1 best args: $SB_ARGS" | tee $OUT/serve_best_args.txt
 [ "${SB_T:-130}" = 0 ] || eval timeout ${SB_T:-130} python3 -m atvla_jax.serve_bench --config go1 --device gpu --dtype bf16 \
