@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# Issue 12, item 3 ("what a practitioner would try"): several training-side rows from scratch in ONE lent-GPU call
+# (carry: [".whl"]), each the recipe with one change, on the same demos and scenes, trained in parallel processes on
+# the one GPU (sim_small at batch 128 leaves most of an H100 idle), then each evaluated closed loop on the same unseen
+# scenes of TASKS (one process per row and task). Rows (ROWS, default "base conv shift noema"):
+#   base   the recipe as `train.main pretrain` runs it (the 16k row of docs/results.md, same card as the others)
+#   conv   --set vision_stem=conv              (a small conv stem instead of the linear patch embedding)
+#   shift  --aug-shift 2                       (random shift of each camera image by up to 2 px)
+#   noema  --ema 0                             (no weight EMA: the recipe has 0.999)
+#   state  --state-noise 0.1                   (Gaussian noise on the normalized state, against the copycat shortcut)
+# DEMOS (256 per task), SCENES (8192 per task), STEPS (16000), BATCH (128), TASKS (the eval's: pick_place open_drawer
+# stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (130 s kept for the eval).
+# SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers).
+# $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
+# eval_<row>.json (gpu_eval.sh's eval_all.json of the row): <= 7 files.
+set -uo pipefail
+[ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
+export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
+OUT_DIR="${OUT:-runs/gpu_practitioner_out}"; RUN="${RUN:-runs/gpu_practitioner}"
+ROWS="${ROWS:-base conv shift noema}"
+TRAIN_TASKS="stamp wipe_vase unscrew_lid unzip_bag pick_place open_drawer"
+mkdir -p "$OUT_DIR" "$RUN"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT_DIR/timings.txt" 2>/dev/null || true
+T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
+row_args() {
+  case "$1" in
+    base) echo "" ;;
+    conv) echo "--set vision_stem=conv" ;;
+    shift) echo "--aug-shift 2" ;;
+    noema) echo "--ema 0" ;;
+    state) echo "--state-noise 0.1" ;;
+    *) echo "unknown row $1" >&2; return 1 ;;
+  esac
+}
+for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
+for t in $TRAIN_TASKS; do
+  [ -f "$RUN/demos_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
+    --horizon 200 --chunk "${DEMOS:-256}" --out "$RUN/demos_$t" > "$RUN/gen_$t.log" 2>&1 &
+  [ -f "$RUN/scenes_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "${SCENES:-8192}" --seed 1000 \
+    --chunk 1024 --out "$RUN/scenes_$t" > "$RUN/scenes_$t.log" 2>&1 &
+done
+wait; stamp demos
+python -c "from train.demos import merge; merge([f'$RUN/demos_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos')"
+python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes')"
+LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-130} - 15 ))
+echo "pretrain time budget per row: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
+for r in $ROWS; do
+  # shellcheck disable=SC2046
+  python -m train.main pretrain --run "$RUN/row_$r" --demos "$RUN/demos" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
+    --batch "${BATCH:-128}" --ckpt-every "${STEPS:-16000}" --max-minutes "$(python -c "print(max($LEFT, 30) / 60)")" \
+    --scenes "$RUN/scenes" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
+done
+wait; stamp pretrain
+for r in $ROWS; do
+  echo "== $r ($(row_args "$r")): $(python -c "import json; print('step', json.load(open('$RUN/row_$r/pretrain/ckpt/' + sorted(__import__('os').listdir('$RUN/row_$r/pretrain/ckpt'))[-1] + '/meta.json'))['step'])" 2>/dev/null || echo 'no checkpoint')" | tee -a "$OUT_DIR/timings.txt"
+  grep -v "Failed to import" "$RUN/pretrain_$r.log" | tail -4
+done > "$OUT_DIR/pretrain.log"
+for r in $ROWS; do  # every row's eval at once: one process per row and task
+  [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
+  ( GPU_SETUP_DONE=1 MODEL="$RUN/row_$r/pretrain" OUT="$RUN/evalout_$r" RUN="$RUN/eval_$r" TASKS="${TASKS:-pick_place open_drawer stamp}" \
+      EVAL_T="${EVAL_T:-130}" bash scripts/gpu_eval.sh > "$RUN/evalout_$r.log" 2>&1
+    cp "$RUN/evalout_$r/eval_all.json" "$OUT_DIR/eval_$r.json" 2>/dev/null ) &
+done
+wait; stamp eval
+for r in $ROWS; do echo "== $r"; tail -3 "$RUN/evalout_$r.log" 2>/dev/null; done
