@@ -67,3 +67,31 @@ def test_unpaired_shapes_are_refused():
         paired_difference(np.ones(10, bool), np.ones(11, bool))
     with pytest.raises(ValueError, match="seeds"):
         paired_difference(np.ones((2, 10), bool), np.ones((3, 10), bool))
+
+
+def test_eval_summaries_keep_per_episode_outcomes_that_pair(tmp_path):
+    import json
+
+    from train.evaluate import summarize
+    from train.paired import eval_outcomes, main
+
+    # 4 episodes, 2 stages; stage j counts only if every earlier stage was reached too
+    a = summarize(np.array([[1, 1], [1, 0], [0, 1], [1, 1]]), ["grasp", "place"], {})
+    b = summarize(np.array([[1, 0], [1, 0], [1, 1], [0, 0]]), ["grasp", "place"], {})
+    assert a["stages_reached"] == [2, 1, 0, 2] and b["stages_reached"] == [1, 1, 2, 0]
+    paths = []
+    for name, summ in (("a", a), ("b", b)):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"evals": [{"tasks": {"stamp": {"none": summ}}}]}))
+        paths.append(str(path))
+    out = eval_outcomes(paths[0])
+    np.testing.assert_array_equal(out[("stamp", "none", "place")], [True, False, False, True])
+    assert main([*paths, "--json", str(tmp_path / "d.json")]) == 0
+    rows = {r["stage"]: r for r in json.loads((tmp_path / "d.json").read_text())["rows"]}
+    assert rows["grasp"]["a_only"] == 1 and rows["grasp"]["b_only"] == 1 and rows["grasp"]["diff"] == 0
+    assert rows["place"]["a_only"] == 2 and rows["place"]["b_only"] == 1 and rows["place"]["diff"] == 0.25
+    old = json.loads(open(paths[0]).read())
+    del old["evals"][0]["tasks"]["stamp"]["none"]["stages_reached"]
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="per-episode"):
+        eval_outcomes(str(tmp_path / "old.json"))

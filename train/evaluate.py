@@ -161,12 +161,16 @@ def stage_counts(reached: np.ndarray) -> np.ndarray:
 
 
 def summarize(reached: np.ndarray, stage_names, diag: dict) -> dict:
+    """Per sub-stage successes with Wilson CIs, the diagnostics' means, and `stages_reached` [N]: per episode the
+    number of consecutive sub-stages it reached (stage j succeeded iff > j), so two evals of the same episodes can
+    be paired (`python -m train.paired`)."""
     n = int(reached.shape[0])
     stages = []
     for name, x in zip(stage_names, stage_counts(reached)):
         lo, hi = wilson_interval(int(x), n)
         stages.append({"name": name, "successes": int(x), "episodes": n, "rate": x / max(n, 1), "ci95": [lo, hi]})
-    return {"stages": stages, **{k: float(np.mean(v)) for k, v in diag.items()}}
+    per_episode = np.cumprod(np.asarray(reached, bool), axis=1).sum(1).astype(int).tolist() if n else []
+    return {"stages": stages, **{k: float(np.mean(v)) for k, v in diag.items()}, "stages_reached": per_episode}
 
 
 def task_salt(task: str, demo_seed: int | None = None) -> int:

@@ -8,6 +8,11 @@ each model, every seed on the same N episodes):
 - `mcnemar_exact(n10, n01)`: the two-sided exact McNemar test: under "A and B succeed equally often" the discordant
   episodes split as Binomial(n10 + n01, 1/2);
 - `paired_difference(a, b)`: both, with the rates, their Wilson intervals and the discordant counts, as one record.
+
+    python -m train.paired A/eval.json B/eval.json   # every task and sub-stage both evals hold, A - B, paired
+
+(two `train.main eval` outputs of the same episodes: same eval seed and episode count; each eval.json keeps its
+episodes' `stages_reached`).
 """
 from __future__ import annotations
 
@@ -84,3 +89,53 @@ def paired_difference(a, b, resamples: int = RESAMPLES, seed: int = 0) -> dict:
                p_mcnemar=mcnemar_exact(n10, n01), diff_per_seed=per_seed,
                diff_seed_std=float(np.std(per_seed, ddof=1)) if seeds > 1 else None)
     return out
+
+
+def eval_outcomes(path: str) -> dict:
+    """{(task, mode, stage name): [N] bool} of a `train.main eval` eval.json (its first model), from each summary's
+    per-episode `stages_reached`."""
+    import json
+    with open(path) as f:
+        ev = json.load(f)["evals"][0]
+    out = {}
+    for task, modes in ev["tasks"].items():
+        for mode, summ in modes.items():
+            if "stages_reached" not in summ:
+                raise ValueError(f"{path}: {task}/{mode} has no per-episode outcomes (an eval from before they were "
+                                 "kept): evaluate again")
+            reached = np.asarray(summ["stages_reached"])
+            for j, stage in enumerate(summ["stages"]):
+                out[(task, mode, stage["name"])] = reached > j
+    return out
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+    p = argparse.ArgumentParser(prog="python -m train.paired", description="A - B on the same episodes, per task and "
+                                "sub-stage: rates, the paired bootstrap 95% interval and McNemar's exact p")
+    p.add_argument("a", help="eval.json of A (train.main eval)")
+    p.add_argument("b", help="eval.json of B, the same episodes")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    try:
+        a, b = eval_outcomes(args.a), eval_outcomes(args.b)
+        rows = [{"task": k[0], "mode": k[1], "stage": k[2], **paired_difference(a[k], b[k])} for k in a if k in b]
+    except ValueError as e:
+        raise SystemExit(f"train.paired: {e}") from e
+    if not rows:
+        raise SystemExit(f"train.paired: {args.a} and {args.b} share no task and touch mode")
+    print(f"{'task':12s} {'mode':6s} {'stage':10s} {'A':>6s} {'B':>6s} {'A - B':>7s} {'paired 95% CI':>17s} "
+          f"{'A only':>6s} {'B only':>6s} {'McNemar p':>9s}")
+    for r in rows:
+        print(f"{r['task']:12s} {r['mode']:6s} {r['stage']:10s} {r['rate_a']:6.3f} {r['rate_b']:6.3f} {r['diff']:+7.3f} "
+              f"[{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}] {r['a_only']:6d} {r['b_only']:6d} {r['p_mcnemar']:9.3g}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"a": args.a, "b": args.b, "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())
