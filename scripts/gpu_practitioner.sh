@@ -52,7 +52,7 @@ for r in $ROWS; do
 done
 wait; stamp pretrain
 for r in $ROWS; do
-  echo "== $r ($(row_args "$r")): $(python -c "import json; print('step', json.load(open('$RUN/row_$r/pretrain/ckpt/' + sorted(__import__('os').listdir('$RUN/row_$r/pretrain/ckpt'))[-1] + '/meta.json'))['step'])" 2>/dev/null || echo 'no checkpoint')" | tee -a "$OUT_DIR/timings.txt"
+  echo "== $r ($(row_args "$r")): $(python -c "from train import checkpoint as c; print('step', c.read_meta(c.latest('$RUN/row_$r/pretrain/ckpt'))['step'])" 2>/dev/null || echo 'no checkpoint')" | tee -a "$OUT_DIR/timings.txt"
   grep -v "Failed to import" "$RUN/pretrain_$r.log" | tail -4
 done > "$OUT_DIR/pretrain.log"
 for r in $ROWS; do  # every row's eval at once: one process per row and task

@@ -32,8 +32,8 @@ def distill(teacher: str, demos: list[str], out: str, *, student_steps: int = 1,
     lp = load_policy(teacher)
     cfg = lp.cfg
     teacher_steps = teacher_steps or cfg.flow_steps
-    if student_steps >= teacher_steps:
-        raise ValueError(f"student_steps={student_steps} must be fewer than the teacher's {teacher_steps}")
+    if not 1 <= student_steps < teacher_steps:
+        raise ValueError(f"student_steps={student_steps}: expected >= 1 and fewer than the teacher's {teacher_steps}")
     root = demos[0]
     if len(demos) > 1:
         from train.demos import merge
@@ -78,15 +78,11 @@ def main(argv=None) -> int:
     p.add_argument("--compile-cache", default=os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache"))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if args.student_steps < 1:
-        p.error(f"--student-steps {args.student_steps}: expected >= 1")
     for d in args.demos:
         if not os.path.exists(os.path.join(d, "manifest.json")):
             p.error(f"--demos {d}: no manifest.json (make demos with python -m envs_mjx.generate)")
-    if args.compile_cache:
-        import jax
-        jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.compile_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from train.main import setup_jax
+    setup_jax(args)  # the persistent compilation cache, as train.main sets it
     try:
         distill(args.teacher, args.demos, args.out, student_steps=args.student_steps, teacher_steps=args.teacher_steps,
                 tasks=args.tasks, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
