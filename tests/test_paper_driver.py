@@ -78,6 +78,25 @@ def test_execute_stops_in_time_and_resumes_where_it_stopped():
     assert paper.execute(jobs, runner, clock=runner.clock, log=lambda *_: None) and len(runner.calls) == before
 
 
+def test_shards_split_the_work_whole_and_once():
+    jobs = paper.plan("table2", [0, 1, 2])
+    for stage in ("train", "eval"):
+        shards = [paper.select(jobs, stage, (k, 3)) for k in range(3)]
+        for part in shards:
+            assert [j.kind for j in part[:2]] == ["demos", "pretrain"]  # every shard can check they are done
+            assert {j.kind for j in part[2:]} <= ({"train"} if stage == "train" else {"eval"})
+        work = [j for part in shards for j in part[2:]]
+        assert len(work) == len(set(work)) == sum(j.kind == stage for j in jobs)  # each job in exactly one shard
+    evals = [paper.select(jobs, "eval", (k, 3))[2:] for k in range(3)]
+    assert max(map(len, evals)) - min(map(len, evals)) <= len(evals[0]) // 2 + 1
+    assert paper.select(jobs, "demos") == jobs[:2]
+    assert paper.select(jobs) == jobs  # one process keeps the plan's order
+    assert paper.select(jobs, None, (0, 2))[2:3] == [j for j in jobs if j.kind == "train"][:1]
+    with pytest.raises(SystemExit):
+        paper.parse_args(["table2", "--shard", "3/3"])
+    assert paper.parse_args(["table2", "--shard", "1/4"]).shard == (1, 4)
+
+
 def _fake_stage(run, model, seed, step):
     ckpt = os.path.join(run, f"seed{seed}", model, "ckpt")
     checkpoint.save(ckpt, step, {"w": np.arange(3.0, dtype=np.float32) + seed}, {"note": "fake"})

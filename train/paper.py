@@ -87,6 +87,22 @@ def plan(target: str, seeds) -> list[Job]:
     return jobs
 
 
+def select(jobs: list[Job], stage: str | None = None, shard: tuple[int, int] = (0, 1)) -> list[Job]:
+    """The jobs one of several processes does (`--stage`, `--shard K/N`): demos and pretraining stay in every list
+    (they must be done before the shards start: `execute` does them where they are not), then only the `stage` kind
+    ("train" or "eval"; "demos": none; None: both), and of those every N-th training from the K-th, and the K-th of N contiguous
+    slices of the cells sorted by task (so a process compiles few rollouts)."""
+    k, n = shard
+    if stage is None and n == 1:
+        return list(jobs)  # the plan's order: each model's training, then its cells
+    head = [j for j in jobs if j.kind in ("demos", "pretrain")]
+    trains = [j for j in jobs if j.kind == "train"] if stage in (None, "train") else []
+    cells = sorted((j for j in jobs if j.kind in ("eval", "fig3")), key=lambda j: (j.task, j.model.name, j.seed)) \
+        if stage in (None, "eval") else []
+    size = -(-len(cells) // n)
+    return head + trains[k::n] + cells[k * size:(k + 1) * size]
+
+
 def execute(jobs: list[Job], runner, max_minutes: float | None = None, clock=time.monotonic, log=print) -> bool:
     """Run the jobs `runner` has not done yet, in order; with `max_minutes`, start none that would not fit (training
     stages get what is left and stop in time). Returns whether every job is done."""
@@ -390,6 +406,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fig3-every", type=int, default=4, help="Fig. 3 takes every n-th control step")
     p.add_argument("--max-minutes", type=float, default=None, help="start no work that would not end within M "
                    "minutes (training stages stop and save in time); the same command resumes")
+    p.add_argument("--stage", choices=("demos", "train", "eval"), default=None,
+                   help="only the demos and pretraining, only the training stages, or only the cells (for parallel "
+                        "processes on one GPU: the demos first, in one process)")
+    p.add_argument("--shard", default="0/1", metavar="K/N",
+                   help="this process's share of the jobs: every N-th training from the K-th, the K-th of N slices of "
+                        "the cells (default: %(default)s, all); a shard writes no docs")
     p.add_argument("--plan", action="store_true", help="print what is done and what is left; run nothing")
     p.add_argument("--write-only", action="store_true", help="write the docs from the finished cells; run nothing")
     p.add_argument("--doc", default="docs/paper.md")
@@ -411,6 +433,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     for flag in ("pretrain_steps", "finetune_steps", "baseline_steps", "batch"):
         if getattr(a, flag) is not None and getattr(a, flag) < 1:
             p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: expected an integer >= 1")
+    m = re.fullmatch(r"(\d+)/(\d+)", a.shard)
+    if not m or not int(m.group(1)) < int(m.group(2)):
+        p.error(f"--shard {a.shard}: expected K/N with 0 <= K < N")
+    a.shard = (int(m.group(1)), int(m.group(2)))
     if a.max_minutes is not None and not a.max_minutes > 0:
         p.error(f"--max-minutes {a.max_minutes}: expected a number > 0")
     for flag in ("pretrained", "demos"):
@@ -423,7 +449,12 @@ def main(argv=None, runner=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     runner = runner or Runner(args)
-    jobs = plan(args.target, args.seeds)
+    jobs = select(plan(args.target, args.seeds), args.stage, args.shard)
+    if args.stage == "eval":  # the cells of a model not trained yet wait for a `--stage train` run
+        untrained = [j for j in jobs if j.kind in ("eval", "fig3") and runner.result_path(j) is None]
+        for j in untrained:
+            print(f"[paper] skipped (its model is not trained yet): {j.describe()}")
+        jobs = [j for j in jobs if j not in untrained]
     command = "python -m train.paper " + " ".join(shlex.quote(x) for x in argv)
     if args.plan:
         for job in jobs:
@@ -433,6 +464,9 @@ def main(argv=None, runner=None) -> int:
         import envs_mjx  # noqa: F401  (its XLA:CPU flag must precede JAX's backends)
         finished = execute(jobs, runner, args.max_minutes)
         print(f"[paper] {args.target}: {'every cell is done' if finished else 'not finished (resumable)'}")
+        if args.shard[1] > 1 or args.stage:
+            print("[paper] a shard or stage writes no docs: `--write-only` writes them from every finished cell")
+            return 0
     paths = write(args.target, args, runner, command)
     print(f"[paper] wrote {', '.join(str(v) for v in paths.values() if v)}")
     return 0
