@@ -17,7 +17,7 @@ set -uo pipefail
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
 OUT_DIR="${OUT:-runs/gpu_paper_out}"; RUN="${RUN:-runs/paper}"; TARGET="${TARGET:-table2}"; N="${NPROC:-4}"
 ARGS="${ARGS:---demo-episodes 32 --batch 32 --finetune-steps 3000}"; SEEDS="${SEEDS:-0 1 2}"
-mkdir -p "$OUT_DIR" "$RUN/cells"
+mkdir -p "$OUT_DIR" "$RUN/cells"; OUT_DIR="$(cd "$OUT_DIR" && pwd)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT_DIR/timings.txt" 2>/dev/null || true
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
 touch "$RUN/cells/.start"
