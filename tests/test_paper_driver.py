@@ -321,6 +321,9 @@ def test_runner_evaluates_a_cell_closed_loop_and_the_table_reads_it(tmp_path, mo
     record = paper_report.aggregate(TABLE1, paper.collect_cells(TABLE1, runner, [0]), {"episodes": 4})
     rdp_row = next(r for r in record["rows"] if r["key"] == "RDP")
     assert rdp_row["tasks"]["stamp"][1]["ours"]["trials"] == 4 and rdp_row["tasks"]["stamp"][0]["scripted"]
+    monkeypatch.setattr(paper, "ROLLOUTS_KEPT", 1)  # a new task's rollout replaces the old one (memory is bounded)
+    runner.run(paper.Job("eval", rdp, 0, "wipe_vase", Condition(start="grasped")), None)
+    assert [k[1] for k in runner._rollouts] == ["wipe_vase"]
 
 
 def paper_policy_init(cfg):

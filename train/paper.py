@@ -36,6 +36,7 @@ from train.paper_tables import FIG3_MODELS, FIG3_TASKS, TABLES, Condition, Model
 
 TARGETS = ("table1", "table2", "table3", "fig3")
 ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")  # = train.main's
+ROLLOUTS_KEPT = 3  # compiled rollouts one process keeps (a table's tasks): all of a table run's ran out of 24 GiB
 MARGIN_S = 90.0  # seconds a training stage is given less than what is left: compile, save, the image-swap test
 
 
@@ -290,6 +291,8 @@ class Runner:
         env = self._env(job.task, lp.cfg.image_size, job.condition)
         key = (lp.cfg, job.task, job.condition.start, job.condition.sensor_noise, json.dumps(lp.stats.to_json()))
         if key not in self._rollouts:  # one compile serves every seed and touch mode of a config and task
+            while len(self._rollouts) >= ROLLOUTS_KEPT:  # the oldest goes: each holds its compiled episode
+                self._rollouts.pop(next(iter(self._rollouts)))
             self._rollouts[key] = make_rollout(env, lp.cfg, ecfg, lp.stats)
         rollout = self._rollouts[key]
         reached, diags = run_episodes(rollout, lp.params, task_salt(job.task), ecfg, modes[job.condition.touch])
