@@ -10,8 +10,10 @@
 #            only where the CPU's are not carried)
 #   NPROC (4), BUDGET (570 s for the call), EVAL_T (seconds kept for the cells, 200)
 #   RUN (runs/paper); its demos/ are carried when made here (the same demos for every seed, on every machine)
-# $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call),
-# train.log and eval.log (each process's last lines).
+# $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call and
+# the meta.json of each checkpoint trained in it, paths relative to RUN), train.log and eval.log (each process's last
+# lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then `python -m train.paper TARGET ARGS --seeds
+# ... --write-only`. Give SEEDS the CPU has not trained (a seed trained on both would have two checkpoints).
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
@@ -43,5 +45,11 @@ for stage in train eval; do
   for k in $(seq 0 $((N - 1))); do echo "== $stage shard $k"; grep -v "Failed to import" "$RUN/${stage}_$k.log" | tail -6; done \
     > "$OUT_DIR/$stage.log"
 done
-(cd "$RUN/cells" && find . -name '*.json' -newer .start -print0 | tar -czf "$OUT_DIR/cells.tgz" --null -T -)
-echo "cells brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | wc -l)" | tee -a "$OUT_DIR/timings.txt"
+# the cells made here and the meta.json of each stage's latest checkpoint trained here: a cell is found by its
+# checkpoint's (step, sha256), so the metas come too (not the 13 MB weights; evaluating anew needs those)
+(cd "$RUN" && { find cells -name '*.json' -newer cells/.start
+                for d in $(find . -type d -name ckpt -newer cells/.start); do
+                  last=$(ls -d "$d"/step_* 2>/dev/null | sort | tail -1); [ -n "$last" ] && echo "$last/meta.json"
+                done; } | tar -czf "$OUT_DIR/cells.tgz" -T -)
+echo "brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | grep -c '^cells/') cells, $(tar -tzf "$OUT_DIR/cells.tgz" \
+  | grep -c meta.json) checkpoint metas; here: tar -xzf cells.tgz -C $RUN --skip-old-files" | tee -a "$OUT_DIR/timings.txt"
