@@ -1,19 +1,20 @@
 #!/usr/bin/env bash
-# Issue 13: cells of a paper table in ONE lent-GPU call (carry: [".whl", "runs/paper/demos"]), with `train.paper`'s
-# own resumable jobs split over NPROC processes on the one GPU: first every training stage (`--stage train --shard
-# k/N`), then every cell (`--stage eval --shard k/N`). The cells' names hash the checkpoint and the eval settings, so
-# the cells brought back sit beside those made on the CPU here and `--write-only` writes the table from all of them.
+# Issue 13: cells of a paper table in ONE lent-GPU call (carry: [".whl"]), with `train.paper`'s own resumable jobs
+# split over NPROC processes on the one GPU: first every training stage (`--stage train --shard k/N`), then every cell
+# (`--stage eval --shard k/N`). The cells' names hash the checkpoint and the eval settings, so the cells brought back
+# sit beside those made on the CPU here and `--write-only` writes the table from all of them.
 #   TARGET   table1 | table2 | table3 (default table2)
 #   ARGS     train.paper's settings; they must be those of the run they join (default: the CPU run of
 #            docs/paper.md, "--demo-episodes 32 --batch 32 --finetune-steps 3000")
-#   SEEDS    training seeds of the headline rows (default "0 1 2"; a shard's cells of seed 0 are made again here
-#            only where the CPU's are not carried)
+#   SEEDS    training seeds of the headline rows (default "0 1 2"). To join the CPU's seed 0, give SEEDS="1 2": a
+#            seed trained on both machines would have two checkpoints, and only the CPU's cells would be found here
 #   NPROC (4), BUDGET (570 s for the call), EVAL_T (seconds kept for the cells, 200)
-#   RUN (runs/paper); its demos/ are carried when made here (the same demos for every seed, on every machine)
+#   RUN (runs/paper). Its demos are made there with train.paper's seed and count (the CPU's 534 MB are too big to
+#   carry), so they match the CPU's up to the machines' float differences
 # $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call and
 # the meta.json of each checkpoint trained in it, paths relative to RUN), train.log and eval.log (each process's last
 # lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then `python -m train.paper TARGET ARGS --seeds
-# ... --write-only`. Give SEEDS the CPU has not trained (a seed trained on both would have two checkpoints).
+# ... --write-only`.
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU

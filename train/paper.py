@@ -36,7 +36,7 @@ from train.paper_tables import FIG3_MODELS, FIG3_TASKS, TABLES, Condition, Model
 
 TARGETS = ("table1", "table2", "table3", "fig3")
 ALL_TASKS = ("stamp", "wipe_vase", "unscrew_lid", "unzip_bag", "pick_place", "open_drawer")  # = train.main's
-ROLLOUTS_KEPT = 3  # compiled rollouts one process keeps (a table's tasks): all of a table run's ran out of 24 GiB
+ROLLOUTS_KEPT = 3  # compiled rollouts one process keeps (a table's tasks); keeping all ran out of 24 GiB at cell 17
 MARGIN_S = 90.0  # seconds a training stage is given less than what is left: compile, save, the image-swap test
 
 
@@ -91,8 +91,8 @@ def plan(target: str, seeds) -> list[Job]:
 def select(jobs: list[Job], stage: str | None = None, shard: tuple[int, int] = (0, 1)) -> list[Job]:
     """The jobs one of several processes does (`--stage`, `--shard K/N`): demos and pretraining stay in every list
     (they must be done before the shards start: `execute` does them where they are not), then only the `stage` kind
-    ("train" or "eval"; "demos": none; None: both), and of those every N-th training from the K-th, and the K-th of N contiguous
-    slices of the cells sorted by task (so a process compiles few rollouts)."""
+    ("train" or "eval"; "demos": none; None: both), and of those every N-th training from the K-th, and the K-th of
+    N contiguous slices of the cells sorted by task (so a process compiles few rollouts)."""
     k, n = shard
     if stage is None and n == 1:
         return list(jobs)  # the plan's order: each model's training, then its cells
