@@ -21,7 +21,14 @@ def test_classify_known_tracks():
     np.testing.assert_allclose(out["reached_not_held"]["xy_mm_median"], 15.0)
     np.testing.assert_allclose(out["reached_none"]["closest_to_target_mm_median"], 50.0)
     np.testing.assert_allclose([out["reached_none"]["xy_mm_median"], out["reached_none"]["dz_mm_median"]], [40.0, 30.0])
+    np.testing.assert_allclose([out["reached_not_held"]["dx_mm_median"], out["reached_not_held"]["dy_mm_median"]],
+                               [0.0, 15.0])  # the signed parts: +y of the target
     assert out["reached_none"]["t_closest_median"] == 1.0 and out["success"]["t_closest_median"] == 0.5
+    touch = np.zeros((4, t))
+    touch[2, 1] = 5.0  # episode 2's pad pressed on the target without holding it
+    out_t = classify(np.array([True, False, False, False]), pads, cands, np.zeros(4, int), reach_m=0.02, touch=touch)
+    assert out_t["reached_not_held"]["touched_share"] == 1.0 and out_t["reached_none"]["touched_share"] == 0.0
+    assert "touched_share" not in out["success"]
     # with the target named as candidate 1, episode 1 reached it and episode 0 went to the other one
     out1 = classify(np.array([False, False, False, False]), pads, cands, np.ones(4, int), reach_m=0.02)
     assert out1["reached_not_held"]["count"] == 1 and out1["wrong_object"]["count"] == 2

@@ -28,6 +28,8 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx import tactile
+
 # task -> (kind, names): candidate objects the named target is one of ("body": body origins, "geom": geom centres)
 CANDIDATES = {
     "pick_place": ("body", ("cube", "ball", "bar")),
@@ -39,7 +41,8 @@ RIGHT_PADS = (2, 3)  # indices into `Handles.pad_geoms` (left a, left b, right a
 
 def make_probe(env, task: str):
     """probe(state) -> {"pads": [3] right pad midpoint, "cands": [K, 3], "target": int32}: what one control step
-    records for the classification."""
+    records for the classification; for tasks whose candidates are geoms also "touch": the larger of the two right
+    pads' contact force norms (N) on the named geom."""
     if task not in CANDIDATES:
         raise ValueError(f"failure_modes: no candidate objects for task {task!r}; known: {sorted(CANDIDATES)}")
     kind, names = CANDIDATES[task]
@@ -51,20 +54,27 @@ def make_probe(env, task: str):
         d = state.data
         cands = (d.xpos if kind == "body" else d.geom_xpos)[ids]
         target = state.params["target"] if len(names) > 1 else jnp.zeros((), jnp.int32)
-        return {"pads": d.geom_xpos[pads].mean(0), "cands": cands, "target": jnp.asarray(target, jnp.int32)}
+        out = {"pads": d.geom_xpos[pads].mean(0), "cands": cands, "target": jnp.asarray(target, jnp.int32)}
+        if kind == "geom":
+            named = ids[target][None]
+            out["touch"] = jnp.max(jnp.stack([jnp.linalg.norm(tactile.pair_force(env.mx, d, pad[None], named))
+                                              for pad in pads]))
+        return out
     return probe
 
 
 def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, target: np.ndarray,
-             reach_m: float = 0.02) -> dict:
+             reach_m: float = 0.02, touch: np.ndarray | None = None) -> dict:
     """Failure classes of the episodes that miss the first stage.
 
     first_stage [N] bool; pads [N, T, 3]; cands [N, T, K, 3]; target [N] (the named candidate). Returns the count
     and share of each class (`success` and the three failures), and per class the medians of the closest approach
     to the named object (mm) and of its horizontal and vertical parts at that step (`xy_mm`, `dz_mm`: pads above the
-    object > 0), and when it came (`t_closest_median`, a fraction of the episode: near 1, the episode ran out). Steps
+    object > 0; `dx_mm`, `dy_mm`: the signed world-frame parts of the horizontal one, so a miss that always falls on
+    one side shows as a median far from 0), and when it came (`t_closest_median`, a fraction of the episode: near 1, the episode ran out). Steps
     whose record is not finite (the physics diverged) are skipped; `non_finite` counts the
-    episodes with any."""
+    episodes with any. `touch` [N, T] (N, optional): a right pad's contact force on the named object; each class then
+    also gets `touched_share`, the share of its episodes in which a pad touched it (> `tactile.CONTACT_THRESHOLD`)."""
     first_stage = np.asarray(first_stage, bool)
     n, t, k = cands.shape[:3]
     delta = pads[:, :, None, :] - cands  # [N, T, K, 3]
@@ -91,8 +101,11 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
         ok = mask & np.isfinite(to_target)
         out[name] = {"count": int(mask.sum()), "share": float(mask.mean()) if n else 0.0,
                      "closest_to_target_mm_median": med(to_target, ok), "xy_mm_median": med(xy, ok),
-                     "dz_mm_median": med(dz, ok),
+                     "dz_mm_median": med(dz, ok), "dx_mm_median": med(at[:, 0], ok), "dy_mm_median": med(at[:, 1], ok),
                      "t_closest_median": float(np.median(t_star[ok] / max(t - 1, 1))) if ok.any() else None}
+        if touch is not None:
+            touched = (np.nan_to_num(np.asarray(touch)) > tactile.CONTACT_THRESHOLD).any(1)
+            out[name]["touched_share"] = float(touched[mask].mean()) if mask.any() else None
     return out
 
 
@@ -112,7 +125,8 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
         env = envs_mjx.make(task, image_size=lp.cfg.image_size)
         rollout = make_rollout(env, lp.cfg, ecfg, lp.stats, compute=lp.compute, probe=make_probe(env, task))
         reached, _, rec = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
-        out["tasks"][task] = classify(reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0], reach_m=reach_m)
+        out["tasks"][task] = classify(reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0], reach_m=reach_m,
+                                      touch=rec.get("touch"))
         print(f"[failure_modes] {task}: " + ", ".join(
             f"{c} {v['count']}" for c, v in out["tasks"][task].items() if isinstance(v, dict)), flush=True)
     return out
