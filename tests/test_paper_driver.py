@@ -338,3 +338,15 @@ def test_defaults_start_from_the_shipped_checkpoint_and_none_trains_one():
     assert os.path.abspath(a.pretrained) == SHIPPED and a.batch == paper.PAPER_SMALL_BATCH
     assert paper.parse_args(["table2", "--pretrained", "none"]).pretrained is None  # used to fail: "no such folder"
     assert paper.parse_args(["table2", "--config", "sim"]).pretrained is None
+
+
+def test_a_row_trained_once_is_paired_with_that_seed_alone():
+    # Ex3 (headline) has seeds 0 and 1, the dropout row (trained once) seed 0 only: the comparison uses seed 0 of
+    # both, so the discordant counts are those of one seed's 50 episodes, not the dropout row's repeated twice
+    rates = {(row, task): [0.9, r] for row, r in (("Ex3", 0.4), ("Ex3-dropout", 0.6)) for task in TABLE2.tasks}
+    cells = fake_cells(TABLE2, rates, episodes=50, seeds=(0, 1))
+    assert [r["seed"] for r in cells[("Ex3", "stamp")]] == [0, 1] and len(cells[("Ex3-dropout", "stamp")]) == 1
+    comps = paper_report.compare(TABLE2, cells, {t: ["s0", "s1"] for t in TABLE2.tasks})
+    c = [c for c in comps if (c["a"], c["b"], c["task"]) == ("Ex3-dropout", "Ex3", "stamp")][0]
+    assert c["seeds_a"] == c["seeds_b"] == 1
+    assert (c["a_only"], c["b_only"]) == (10, 0) and c["diff"] == pytest.approx(0.2)

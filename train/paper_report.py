@@ -35,6 +35,16 @@ def _runs(records: list[dict]) -> np.ndarray:
     return np.stack([stage_success(r["reached"]) for r in records])
 
 
+def common_seeds(ca: list[dict], cb: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The records of two cells restricted to the training seeds both have, in the same order. A row trained once
+    (seed 0) is compared with seed 0 of a headline row, not repeated against each of its seeds: the pairs are the
+    same weights' episodes (or the same seed's models), and the discordant counts are not inflated."""
+    sb = {r.get("seed"): r for r in cb}
+    both = [r.get("seed") for r in ca if r.get("seed") in sb]
+    sa = {r.get("seed"): r for r in ca}
+    return [sa[s] for s in both], [sb[s] for s in both]
+
+
 def rate_summary(success: np.ndarray) -> dict:
     """`[seeds, N]` bool -> rate (mean over seeds and episodes), Wilson 95% of the pooled counts, per-seed rates."""
     k, n = int(success.sum()), int(success.size)
@@ -110,8 +120,8 @@ def compare(table: Table, cells: dict, names: dict) -> list[dict]:
         ra, rb = by_key[a], by_key[b]
         pooled_a, pooled_b = [], []
         for task in table.tasks:
-            ca, cb = cells.get((a, task)), cells.get((b, task))
-            if not ca or not cb:
+            ca, cb = common_seeds(cells.get((a, task)) or [], cells.get((b, task)) or [])
+            if not ca:
                 continue
             sa, sb = _runs(ca), _runs(cb)
             first = max(_scripted_stages(ra, task), _scripted_stages(rb, task))
