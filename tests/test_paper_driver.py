@@ -350,3 +350,14 @@ def test_a_row_trained_once_is_paired_with_that_seed_alone():
     c = [c for c in comps if (c["a"], c["b"], c["task"]) == ("Ex3-dropout", "Ex3", "stamp")][0]
     assert c["seeds_a"] == c["seeds_b"] == 1
     assert (c["a_only"], c["b_only"]) == (10, 0) and c["diff"] == pytest.approx(0.2)
+
+
+def test_only_start_keeps_the_cells_of_one_start_and_their_trainings():
+    jobs = paper.plan("table1", [0])
+    grasped = paper.only_start(jobs, "grasped")
+    cells = [j for j in grasped if j.kind == "eval"]
+    assert cells and all(j.condition.start == "grasped" for j in cells)
+    assert len(cells) == sum(j.kind == "eval" and j.condition.start == "grasped" for j in jobs)
+    trained = {(j.model, j.seed) for j in grasped if j.kind == "train"}
+    assert trained == {(j.model, j.seed) for j in cells}  # the keep-state model (home start only) is left out
+    assert [j for j in grasped if j.kind in ("demos", "pretrain")] == [j for j in jobs if j.kind in ("demos", "pretrain")]

@@ -104,6 +104,15 @@ def select(jobs: list[Job], stage: str | None = None, shard: tuple[int, int] = (
     return head + trains[k::n] + cells[k * size:(k + 1) * size]
 
 
+def only_start(jobs: list[Job], start: str) -> list[Job]:
+    """The cells whose condition starts at `start` ("home" or "grasped") and the trainings of their models; demos,
+    pretraining and fig3 jobs stay."""
+    cells = [j for j in jobs if j.kind == "eval" and j.condition.start == start]
+    needed = {(j.model, j.seed) for j in cells}
+    return [j for j in jobs if j.kind in ("demos", "pretrain", "fig3") or j in cells
+            or (j.kind == "train" and (j.model, j.seed) in needed)]
+
+
 def execute(jobs: list[Job], runner, max_minutes: float | None = None, clock=time.monotonic, log=print) -> bool:
     """Run the jobs `runner` has not done yet, in order; with `max_minutes`, start none that would not fit (training
     stages get what is left and stop in time). Returns whether every job is done."""
@@ -413,6 +422,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--stage", choices=("demos", "train", "eval"), default=None,
                    help="only the demos and pretraining, only the training stages, or only the cells (for parallel "
                         "processes on one GPU: the demos first, in one process)")
+    p.add_argument("--start", choices=("home", "grasped"), default=None,
+                   help="only the cells that start there (and the trainings they need): e.g. a table's grasped-start "
+                        "comparison first, the rest in a later run")
     p.add_argument("--shard", default="0/1", metavar="K/N",
                    help="this process's share of the jobs: every N-th training from the K-th, the K-th of N slices of "
                         "the cells (default: %(default)s, all); a shard writes no docs")
@@ -454,6 +466,8 @@ def main(argv=None, runner=None) -> int:
     args = parse_args(argv)
     runner = runner or Runner(args)
     jobs = select(plan(args.target, args.seeds), args.stage, args.shard)
+    if args.start:
+        jobs = only_start(jobs, args.start)
     if args.stage == "eval":  # the cells of a model not trained yet wait for a `--stage train` run
         untrained = [j for j in jobs if j.kind in ("eval", "fig3") and runner.result_path(j) is None]
         for j in untrained:
