@@ -89,9 +89,16 @@ TABLE1 = Table(
             Condition(start="grasped", touch="none")),
         Row("Ex3@grasped", "AT-VLA, grasped start (beyond the paper)", _finetune("Ex3"), GRASPED),
         Row("Ex3+state", "AT-VLA, state token kept in contact (beyond the paper)", EX3_KEEP_STATE, Condition()),
+        # in a grasped start the pads touch from the first step, so the gate fires at once: these two rows tell the
+        # query switch (the state token dropped) from the touch input and from the weights
+        Row("Ex3+state@grasped", "AT-VLA, state token kept in contact, grasped start (beyond the paper)",
+            EX3_KEEP_STATE, GRASPED),
+        Row("Ex3-zeros@grasped", "AT-VLA, touch zeroed, grasped start (beyond the paper)", _finetune("Ex3"),
+            Condition(start="grasped", touch="zeros")),
     ),
     comparisons=(("Ex3", "Ex0"), ("Ex3", "VTLA"), ("Ex3", "RDP"), ("Ex3@grasped", "VTLA"), ("Ex3@grasped", "RDP"),
-                 ("Ex3@grasped", "Ex0@grasped")),
+                 ("Ex3@grasped", "Ex0@grasped"), ("Ex3+state@grasped", "Ex3@grasped"),
+                 ("Ex3-zeros@grasped", "Ex3@grasped"), ("Ex3+state@grasped", "Ex0@grasped")),
     paper={  # Table 1 of the paper; its stamp columns are Right Grasp -> Stamp -> Place
         "GO-1": {"unzip_bag": [1.0, 0.87, 0.87, 0.20], "stamp": [1.0, 0.80, 0.13],
                  "wipe_vase": [1.0, 0.93, 0.30, 0.07], "unscrew_lid": [1.0, 0.87, 0.27]},
