@@ -21,9 +21,9 @@ def test_each_table_plans_its_rows_models_and_cells():
         [("finetune_Ex0", s) for s in range(3)] + [("finetune_Ex3", s) for s in range(3)]
         + [("baseline_VTLA", 0), ("baseline_RDP", 0), ("finetune_Ex3_keep_state", 0)])
     evals = [j for j in jobs if j.kind == "eval"]
-    # headline x seeds x tasks, baselines, Ex0 / Ex3 grasped, keep-state home and grasped, Ex3 and keep-state with
-    # touch zeroed, grasped
-    assert len(evals) == len(set(evals)) == 3 * 4 * 2 + 4 * 2 + 4 * 2 + 4 * 2 + 4 * 2 + 4
+    # Ex0, Ex3 x 3 seeds x 4 tasks; VTLA, RDP; Ex0, Ex3 grasped; keep-state home, keep-state grasped; Ex3 and
+    # keep-state with touch zeroed, grasped
+    assert len(evals) == len(set(evals)) == 2 * 3 * 4 + 2 * 4 + 2 * 4 + 4 + 4 + 4 + 4
     for i, job in enumerate(jobs):  # every cell after its model's training
         if job.kind == "eval":
             assert any(j.kind == "train" and (j.model, j.seed) == (job.model, job.seed) for j in jobs[:i])
