@@ -49,8 +49,10 @@ done
 # the cells made here and the meta.json of each stage's latest checkpoint trained here: a cell is found by its
 # checkpoint's (step, sha256), so the metas come too (not the 13 MB weights; evaluating anew needs those)
 (cd "$RUN" && { find cells -name '*.json' -newer cells/.start
-                for d in $(find . -type d -name ckpt -newer cells/.start); do
-                  last=$(ls -d "$d"/step_* 2>/dev/null | sort | tail -1); [ -n "$last" ] && echo "$last/meta.json"
-                done; } | tar -czf "$OUT_DIR/cells.tgz" -T -)
+                PYTHONPATH="$OLDPWD${PYTHONPATH:+:$PYTHONPATH}" python -c "import sys; from train import checkpoint
+for d in sys.argv[1:]:
+    last = checkpoint.latest(d)
+    if last: print(last + '/meta.json')" $(find . -type d -name ckpt -newer cells/.start); } \
+   | tar -czf "$OUT_DIR/cells.tgz" -T -)
 echo "brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | grep -c '^cells/') cells, $(tar -tzf "$OUT_DIR/cells.tgz" \
   | grep -c meta.json) checkpoint metas; here: tar -xzf cells.tgz -C $RUN --skip-old-files" | tee -a "$OUT_DIR/timings.txt"

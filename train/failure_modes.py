@@ -71,8 +71,8 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
     and share of each class (`success` and the three failures), and per class the medians of the closest approach
     to the named object (mm) and of its horizontal and vertical parts at that step (`xy_mm`, `dz_mm`: pads above the
     object > 0; `dx_mm`, `dy_mm`: the signed world-frame parts of the horizontal one, so a miss that always falls on
-    one side shows as a median far from 0), and when it came (`t_closest_median`, a fraction of the episode: near 1, the episode ran out). Steps
-    whose record is not finite (the physics diverged) are skipped; `non_finite` counts the
+    one side shows as a median far from 0), and when it came (`t_closest_median`, a fraction of the episode: near 1,
+    the episode ran out). Steps whose record is not finite (the physics diverged) are skipped; `non_finite` counts the
     episodes with any. `touch` [N, T] (N, optional): a right pad's contact force on the named object; each class then
     also gets `touched_share`, the share of its episodes in which a pad touched it (> `tactile.CONTACT_THRESHOLD`)."""
     first_stage = np.asarray(first_stage, bool)
@@ -95,6 +95,7 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
         "reached_not_held": ~first_stage & reached_target,
         "reached_none": ~first_stage & ~reached_target & ~reached_other,
     }
+    touched = None if touch is None else (np.nan_to_num(np.asarray(touch)) > tactile.CONTACT_THRESHOLD).any(1)
     med = lambda x, m: float(np.median(x[m]) * 1e3) if m.any() else None  # noqa: E731
     out = {"episodes": n, "reach_m": reach_m, "non_finite": int((~finite.all((1, 2))).sum())}
     for name, mask in classes.items():
@@ -103,8 +104,7 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
                      "closest_to_target_mm_median": med(to_target, ok), "xy_mm_median": med(xy, ok),
                      "dz_mm_median": med(dz, ok), "dx_mm_median": med(at[:, 0], ok), "dy_mm_median": med(at[:, 1], ok),
                      "t_closest_median": float(np.median(t_star[ok] / max(t - 1, 1))) if ok.any() else None}
-        if touch is not None:
-            touched = (np.nan_to_num(np.asarray(touch)) > tactile.CONTACT_THRESHOLD).any(1)
+        if touched is not None:
             out[name]["touched_share"] = float(touched[mask].mean()) if mask.any() else None
     return out
 

@@ -39,10 +39,9 @@ def common_seeds(ca: list[dict], cb: list[dict]) -> tuple[list[dict], list[dict]
     """The records of two cells restricted to the training seeds both have, in the same order. A row trained once
     (seed 0) is compared with seed 0 of a headline row, not repeated against each of its seeds: the pairs are the
     same weights' episodes (or the same seed's models), and the discordant counts are not inflated."""
-    sb = {r.get("seed"): r for r in cb}
-    both = [r.get("seed") for r in ca if r.get("seed") in sb]
-    sa = {r.get("seed"): r for r in ca}
-    return [sa[s] for s in both], [sb[s] for s in both]
+    by_seed = {r.get("seed"): r for r in cb}
+    both = [r for r in ca if r.get("seed") in by_seed]
+    return both, [by_seed[r.get("seed")] for r in both]
 
 
 def rate_summary(success: np.ndarray) -> dict:

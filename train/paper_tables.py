@@ -89,7 +89,7 @@ TABLE1 = Table(
             Condition(start="grasped", touch="none")),
         Row("Ex3@grasped", "AT-VLA, grasped start (beyond the paper)", _finetune("Ex3"), GRASPED),
         Row("Ex3+state", "AT-VLA, state token kept in contact (beyond the paper)", EX3_KEEP_STATE, Condition()),
-        # in a grasped start the pads touch from the first step, so the gate fires at once: these two rows tell the
+        # in a grasped start the pads touch from the first step, so the gate fires at once: these three rows tell the
         # query switch (the state token dropped) from the touch input and from the weights
         Row("Ex3+state@grasped", "AT-VLA, state token kept in contact, grasped start (beyond the paper)",
             EX3_KEEP_STATE, GRASPED),
