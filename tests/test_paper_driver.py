@@ -15,15 +15,15 @@ def test_each_table_plans_its_rows_models_and_cells():
     jobs = paper.plan("table1", [0, 1, 2])
     trains = [j for j in jobs if j.kind == "train"]
     assert [j.kind for j in jobs[:2]] == ["demos", "pretrain"]
-    # Ex0 and Ex3 (headline) x 3 seeds, the baselines and Ex3 keeping the state token once; the grasped-start rows
-    # reuse Ex0 / Ex3 of seed 0
+    # Ex0, Ex3 and Ex3 keeping the state token (headline rows) x 3 seeds, the baselines once; the grasped-start
+    # rows reuse those fine-tunes
     assert sorted((j.model.name, j.seed) for j in trains) == sorted(
-        [("finetune_Ex0", s) for s in range(3)] + [("finetune_Ex3", s) for s in range(3)]
-        + [("baseline_VTLA", 0), ("baseline_RDP", 0), ("finetune_Ex3_keep_state", 0)])
+        [(f"finetune_{v}", s) for s in range(3) for v in ("Ex0", "Ex3", "Ex3_keep_state")]
+        + [("baseline_VTLA", 0), ("baseline_RDP", 0)])
     evals = [j for j in jobs if j.kind == "eval"]
-    # Ex0, Ex3 x 3 seeds x 4 tasks; VTLA, RDP; Ex0, Ex3 grasped; keep-state home, keep-state grasped; Ex3 and
-    # keep-state with touch zeroed, grasped
-    assert len(evals) == len(set(evals)) == 2 * 3 * 4 + 2 * 4 + 2 * 4 + 4 + 4 + 4 + 4
+    # x 3 seeds x 4 tasks: Ex0, Ex3, keep-state home, Ex0 grasped, keep-state grasped; once: VTLA, RDP, Ex3 grasped,
+    # Ex3 and keep-state with touch zeroed, grasped
+    assert len(evals) == len(set(evals)) == 5 * 3 * 4 + 2 * 4 + 4 + 4 + 4
     for i, job in enumerate(jobs):  # every cell after its model's training
         if job.kind == "eval":
             assert any(j.kind == "train" and (j.model, j.seed) == (job.model, job.seed) for j in jobs[:i])
@@ -363,3 +363,17 @@ def test_only_start_keeps_the_cells_of_one_start_and_their_trainings():
     trained = {(j.model, j.seed) for j in grasped if j.kind == "train"}
     assert trained == {(j.model, j.seed) for j in cells}  # the keep-state model (home start only) is left out
     assert [j for j in grasped if j.kind in ("demos", "pretrain")] == [j for j in jobs if j.kind in ("demos", "pretrain")]
+
+
+def test_only_rows_keeps_the_named_rows_cells_and_their_trainings():
+    jobs = paper.plan("table1", [0, 1, 2])
+    kept = paper.only_rows(jobs, "table1", ["Ex0@grasped", "Ex3+state@grasped"])
+    cells = [j for j in kept if j.kind == "eval"]
+    assert len(cells) == 2 * 3 * 4 and all(j.condition.start == "grasped" for j in cells)
+    assert {j.model.name for j in cells} == {"finetune_Ex0", "finetune_Ex3_keep_state"}
+    assert {j.condition.touch for j in cells} == {"none", "with"}  # not the keep-state row with touch zeroed
+    assert {(j.model.name, j.seed) for j in kept if j.kind == "train"} == {(j.model.name, j.seed) for j in cells}
+    with pytest.raises(ValueError, match="not a measured row of table1.*Ex3@grasped"):
+        paper.only_rows(jobs, "table1", ["Ex0@grasped", "pi0.5"])
+    with pytest.raises(ValueError, match="fig3 has no rows"):
+        paper.only_rows(paper.plan("fig3", [0]), "fig3", ["Ex3"])

@@ -107,7 +107,25 @@ def select(jobs: list[Job], stage: str | None = None, shard: tuple[int, int] = (
 def only_start(jobs: list[Job], start: str) -> list[Job]:
     """The cells whose condition starts at `start` ("home" or "grasped") and the trainings of their models; demos,
     pretraining and fig3 jobs stay."""
-    cells = [j for j in jobs if j.kind == "eval" and j.condition.start == start]
+    return _only_cells(jobs, lambda j: j.condition.start == start)
+
+
+def only_rows(jobs: list[Job], target: str, keys) -> list[Job]:
+    """The cells of the rows `keys` of table `target` (a row is a model under a condition) and the trainings of their
+    models; demos, pretraining and fig3 jobs stay. An unknown key is an error that lists the table's rows."""
+    if target not in TABLES:
+        raise ValueError(f"--rows: {target} has no rows")
+    rows = {r.key: r for r in TABLES[target].rows if r.model is not None}
+    unknown = [k for k in keys if k not in rows]
+    if unknown:
+        raise ValueError(f"--rows {' '.join(unknown)}: not a measured row of {target} (its rows: {', '.join(rows)})")
+    wanted = {(rows[k].model, rows[k].condition) for k in keys}
+    return _only_cells(jobs, lambda j: (j.model, j.condition) in wanted)
+
+
+def _only_cells(jobs: list[Job], keep) -> list[Job]:
+    """The eval jobs for which `keep(job)` holds, the trainings of their models, and every non-cell job but those."""
+    cells = [j for j in jobs if j.kind == "eval" and keep(j)]
     needed = {(j.model, j.seed) for j in cells}
     return [j for j in jobs if j.kind in ("demos", "pretrain", "fig3") or j in cells
             or (j.kind == "train" and (j.model, j.seed) in needed)]
@@ -425,6 +443,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--start", choices=("home", "grasped"), default=None,
                    help="only the cells that start there (and the trainings they need): e.g. a table's grasped-start "
                         "comparison first, the rest in a later run")
+    p.add_argument("--rows", nargs="+", default=None, metavar="KEY",
+                   help="only the cells of these rows (e.g. Ex0@grasped Ex3+state@grasped) and the trainings they "
+                        "need; the docs are written from every finished cell as always")
     p.add_argument("--shard", default="0/1", metavar="K/N",
                    help="this process's share of the jobs: every N-th training from the K-th, the K-th of N slices of "
                         "the cells (default: %(default)s, all); a shard writes no docs")
@@ -468,6 +489,11 @@ def main(argv=None, runner=None) -> int:
     jobs = select(plan(args.target, args.seeds), args.stage, args.shard)
     if args.start:
         jobs = only_start(jobs, args.start)
+    if args.rows:
+        try:
+            jobs = only_rows(jobs, args.target, args.rows)
+        except ValueError as e:
+            raise SystemExit(f"python -m train.paper: error: {e}")
     if args.stage == "eval":  # the cells of a model not trained yet wait for a `--stage train` run
         untrained = [j for j in jobs if j.kind in ("eval", "fig3") and runner.result_path(j) is None]
         for j in untrained:

@@ -86,13 +86,14 @@ TABLE1 = Table(
         Row("VTLA", "VTLA-like (contact phase, grasped start)", Model("baseline", "VTLA"), GRASPED, "VTLA"),
         Row("RDP", "RDP-like (contact phase, grasped start)", Model("baseline", "RDP"), GRASPED, "RDP"),
         Row("Ex0@grasped", "vanilla VLA, grasped start (beyond the paper)", _finetune("Ex0"),
-            Condition(start="grasped", touch="none")),
+            Condition(start="grasped", touch="none"), headline=True),
         Row("Ex3@grasped", "AT-VLA, grasped start (beyond the paper)", _finetune("Ex3"), GRASPED),
-        Row("Ex3+state", "AT-VLA, state token kept in contact (beyond the paper)", EX3_KEEP_STATE, Condition()),
+        Row("Ex3+state", "AT-VLA, state token kept in contact (beyond the paper)", EX3_KEEP_STATE, Condition(),
+            headline=True),
         # in a grasped start the pads touch from the first step, so the gate fires at once: these three rows tell the
         # query switch (the state token dropped) from the touch input and from the weights
         Row("Ex3+state@grasped", "AT-VLA, state token kept in contact, grasped start (beyond the paper)",
-            EX3_KEEP_STATE, GRASPED),
+            EX3_KEEP_STATE, GRASPED, headline=True),
         Row("Ex3-zeros@grasped", "AT-VLA, touch zeroed, grasped start (beyond the paper)", _finetune("Ex3"),
             Condition(start="grasped", touch="zeros")),
         Row("Ex3+state-zeros@grasped", "AT-VLA, state token kept, touch zeroed, grasped start (beyond the paper)",
