@@ -169,8 +169,11 @@ def test_table1_writer_on_fake_results(tmp_path):
     rates = {("Ex0", "stamp"): [1.0, 0.5, 0.2], ("Ex3", "stamp"): [1.0, 0.75, 0.5],
              ("VTLA", "stamp"): [1.0, 0.5, 0.25], ("Ex0", "unscrew_lid"): [1.0, 0.9, 0.25]}
     cells = fake_cells(TABLE1, rates, seeds=(0, 1, 2))
-    record = paper_report.aggregate(TABLE1, cells, {"episodes": 40})
+    cells[("Ex0", "unscrew_lid")] = cells[("Ex0", "unscrew_lid")][:1]  # a headline row with 1 of its 3 seeds so far
+    cells[("VTLA", "stamp")] = cells[("VTLA", "stamp")][:1]  # a row trained once
+    record = paper_report.aggregate(TABLE1, cells, {"episodes": 40, paper_report.SEEDS_KEY: [0, 1, 2]})
     rows = {r["key"]: r for r in record["rows"]}
+    assert (rows["Ex0"]["planned_seeds"], rows["VTLA"]["planned_seeds"]) == (3, 1)
     ex3 = rows["Ex3"]["tasks"]["stamp"]
     assert [s["ours"]["rate"] for s in ex3] == pytest.approx([1.0, 0.75, (20 + 21 + 22) / 120])
     assert ex3[1]["ours"]["seeds"] == 3 and ex3[2]["ours"]["seed_std"] == pytest.approx(np.std([20, 21, 22], ddof=1) / 40)
@@ -189,6 +192,7 @@ def test_table1_writer_on_fake_results(tmp_path):
     text = open(paths["doc"]).read()
     assert "<!-- paper:table1 -->" in text and "0.75 [" in text and "· 0.87" in text and "pending" in text
     assert "(1.00 scripted)" in text
+    assert text.count("(1 of 3 seeds)") == 3  # Ex0's unscrew_lid stages; VTLA (trained once) is not marked
     assert os.path.getsize(paths["figure"]) > 1000
     saved = json.load(open(paths["json"]))
     assert saved["rows"][2]["key"] == "Ex3" and len(saved["comparisons"]) == len(record["comparisons"])
@@ -363,6 +367,16 @@ def test_only_start_keeps_the_cells_of_one_start_and_their_trainings():
     trained = {(j.model, j.seed) for j in grasped if j.kind == "train"}
     assert trained == {(j.model, j.seed) for j in cells}  # the keep-state model (home start only) is left out
     assert [j for j in grasped if j.kind in ("demos", "pretrain")] == [j for j in jobs if j.kind in ("demos", "pretrain")]
+
+
+def test_a_cell_is_collected_with_the_seeds_evaluated_so_far():
+    class Runner:
+        def load(self, job):
+            return {"seed": job.seed} if job.seed == 0 and job.task == "stamp" else None
+
+    cells = paper.collect_cells(TABLE1, Runner(), [0, 1, 2])
+    assert cells[("Ex0", "stamp")] == [{"seed": 0}] and cells[("VTLA", "stamp")] == [{"seed": 0}]
+    assert ("Ex0", "unzip_bag") not in cells  # no seed evaluated: pending
 
 
 def test_only_rows_keeps_the_named_rows_cells_and_their_trainings():

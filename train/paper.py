@@ -366,20 +366,22 @@ class Runner:
 # ---- the tables ---------------------------------------------------------------------------------------------
 
 def collect_cells(table, runner, seeds) -> dict:
-    """{(row key, task): [record per seed]} of the rows whose every planned seed is evaluated on that task."""
+    """{(row key, task): [record per evaluated seed]} of the cells with at least one of their planned seeds evaluated
+    (the written table marks a cell that has fewer seeds than planned: `paper_report.aggregate`'s `planned_seeds`)."""
     cells = {}
     for row in table.rows:
         if row.model is None:
             continue
         for task in table.tasks:
             records = [runner.load(Job("eval", row.model, s, task, row.condition)) for s in seeds_of(row, seeds)]
-            if all(r is not None for r in records):
-                cells[(row.key, task)] = records
+            if any(r is not None for r in records):
+                cells[(row.key, task)] = [r for r in records if r is not None]
     return cells
 
 
 def meta_of(args, runner) -> dict:
-    return {"config": args.config, "episodes": args.episodes, "training seeds of the headline rows": list(args.seeds),
+    from train.paper_report import SEEDS_KEY
+    return {"config": args.config, "episodes": args.episodes, SEEDS_KEY: list(args.seeds),
             "eval seed": args.eval_seed, "exec_steps": args.exec_steps,
             "horizon": args.horizon or "the task's", "fine-tune steps": runner.steps["finetune"],
             "baseline steps": runner.steps["baseline"], "pretrained": runner.pretrained,

@@ -20,6 +20,7 @@ from train.paper_tables import FIG3_COMPARISONS, PAPER_NOTES, Table, components
 from train.wilson import wilson_interval
 
 ORDER = ("table1", "table2", "table3", "fig3")
+SEEDS_KEY = "training seeds of the headline rows"  # the key of a record's meta that lists them
 HEADER = ("# The paper's tables in simulation (issue 13)\n\n"
           "Written by `python -m train.paper table1|table2|table3|fig3` (train/paper.py); each command rewrites its own "
           "section and keeps the notes block in it. Raw numbers: docs/data/paper/; figures: docs/img/paper_*.png.\n")
@@ -87,7 +88,8 @@ def aggregate(table: Table, cells: dict, meta: dict | None = None) -> dict:
     for row in table.rows:
         entry = {"key": row.key, "label": row.label, "model": None if row.model is None else row.model.name,
                  "condition": vars(row.condition) if row.model else None, "paper_row": row.paper, "tasks": {},
-                 "components": components(row.model.variant) if row.model and table.name == "table3" else None}
+                 "components": components(row.model.variant) if row.model and table.name == "table3" else None,
+                 "planned_seeds": len((meta or {}).get(SEEDS_KEY, [0])) if row.headline else 1}
         overall = []
         for task in table.tasks:
             records = cells.get((row.key, task))
@@ -143,10 +145,12 @@ def compare(table: Table, cells: dict, names: dict) -> list[dict]:
 
 # ---- text ---------------------------------------------------------------------------------------------------
 
-def _fmt(s: dict | None, paper=None, scripted: bool = False) -> str:
+def _fmt(s: dict | None, paper=None, scripted: bool = False, planned: int = 1) -> str:
     ours = "pending" if s is None else f"{s['rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
     if s is not None and s["seeds"] > 1:
         ours += f" ±{s['seed_std']:.2f}"
+    if s is not None and s["seeds"] < planned:
+        ours += f" ({s['seeds']} of {planned} seeds)"
     if scripted and s is not None:
         ours = f"({s['rate']:.2f} scripted)"
     return ours + (f" · {paper:.2f}" if paper is not None else " · -")
@@ -168,7 +172,8 @@ def markdown(record: dict) -> str:
             lines += ["", f"**{task}**", ""]
             lines += _head(["row"] + [f"{n} ->" for n in names[:-1]] + [f"{names[-1]} (overall)"])
             for r in rows:
-                lines.append("| " + " | ".join([r["label"]] + [_fmt(s["ours"], s["paper"], s["scripted"])
+                lines.append("| " + " | ".join([r["label"]] + [_fmt(s["ours"], s["paper"], s["scripted"],
+                                                                    r["planned_seeds"])
                                                                for s in r["tasks"][task]]) + " |")
     else:
         tasks = list(record["rows"][0]["tasks"])
@@ -180,8 +185,10 @@ def markdown(record: dict) -> str:
                 c = r["components"] or {}
                 comp = ["x" if c.get(k) else "" for k in ("gate", "adaptive_cross_attention", "direct", "dual_stream")]
                 comp.append(str(c.get("format", "")))
-            cells = [_fmt(r["tasks"][t][-1]["ours"], r["tasks"][t][-1]["paper"]) for t in tasks]
-            lines.append("| " + " | ".join([r["label"]] + comp + cells + [_fmt(r["avg"]["ours"], r["avg"]["paper"])])
+            cells = [_fmt(r["tasks"][t][-1]["ours"], r["tasks"][t][-1]["paper"], planned=r["planned_seeds"])
+                     for t in tasks]
+            lines.append("| " + " | ".join([r["label"]] + comp + cells
+                                           + [_fmt(r["avg"]["ours"], r["avg"]["paper"], planned=r["planned_seeds"])])
                          + " |")
     if record.get("paper_note"):
         lines += ["", f"Note on the paper's numbers: {record['paper_note']}"]
