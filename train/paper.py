@@ -62,10 +62,6 @@ class Job:
         return what
 
 
-def seeds_of(row, seeds) -> list[int]:
-    return list(seeds) if row.headline else list(seeds[:1])
-
-
 def plan(target: str, seeds) -> list[Job]:
     """Every job of `target`, in the order they run: demos, pretraining, then per model and seed its training and its
     cells (so a cut-off run leaves whole rows behind it)."""
@@ -79,7 +75,7 @@ def plan(target: str, seeds) -> list[Job]:
         for row in table.rows:
             if row.model is None:
                 continue
-            for seed in seeds_of(row, seeds):
+            for seed in row.seeds(seeds):
                 cells = per_model.setdefault((row.model, seed), [])
                 cells += [j for j in (Job("eval", row.model, seed, task, row.condition) for task in table.tasks)
                           if j not in cells]
@@ -373,7 +369,7 @@ def collect_cells(table, runner, seeds) -> dict:
         if row.model is None:
             continue
         for task in table.tasks:
-            records = [runner.load(Job("eval", row.model, s, task, row.condition)) for s in seeds_of(row, seeds)]
+            records = [runner.load(Job("eval", row.model, s, task, row.condition)) for s in row.seeds(seeds)]
             if any(r is not None for r in records):
                 cells[(row.key, task)] = [r for r in records if r is not None]
     return cells

@@ -89,7 +89,7 @@ def aggregate(table: Table, cells: dict, meta: dict | None = None) -> dict:
         entry = {"key": row.key, "label": row.label, "model": None if row.model is None else row.model.name,
                  "condition": vars(row.condition) if row.model else None, "paper_row": row.paper, "tasks": {},
                  "components": components(row.model.variant) if row.model and table.name == "table3" else None,
-                 "planned_seeds": len((meta or {}).get(SEEDS_KEY, [0])) if row.headline else 1}
+                 "planned_seeds": len(row.seeds((meta or {}).get(SEEDS_KEY, [0])))}
         overall = []
         for task in table.tasks:
             records = cells.get((row.key, task))

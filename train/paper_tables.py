@@ -53,6 +53,10 @@ class Row:
     paper: str | None = None  # the key of the paper's numbers of this row
     headline: bool = False  # trained with every seed of `--seeds` (else the first only)
 
+    def seeds(self, seeds) -> list[int]:
+        """The training seeds this row is planned on, of the run's `seeds`: all for a headline row, else the first."""
+        return list(seeds) if self.headline else list(seeds[:1])
+
 
 @dataclasses.dataclass(frozen=True)
 class Table:
