@@ -391,3 +391,17 @@ def test_only_rows_keeps_the_named_rows_cells_and_their_trainings():
         paper.only_rows(jobs, "table1", ["Ex0@grasped", "pi0.5"])
     with pytest.raises(ValueError, match="fig3 has no rows"):
         paper.only_rows(paper.plan("fig3", [0]), "fig3", ["Ex3"])
+
+
+def test_a_training_stage_with_rows_or_a_start_keeps_the_trainings_those_cells_need(capsys):
+    # --rows and --start select cells, and a training is kept by the cells that need it: they filter the whole plan
+    # before --stage drops the cells (filtered after, a `--stage train --rows ...` run had no cell left, so it trained
+    # nothing and said that every cell was done)
+    argv = ["table1", "--seeds", "0", "1", "--stage", "train", "--plan"]
+    assert paper.main(argv + ["--start", "home", "--rows", "Ex0", "Ex3+state"], runner=FakeRunner()) == 0
+    listed = capsys.readouterr().out.splitlines()
+    trains = [line for line in listed if "] train " in line]
+    assert len(trains) == 4 and all("finetune_Ex0 " in t or "finetune_Ex3_keep_state " in t for t in trains)
+    assert not [line for line in listed if "] eval " in line]
+    assert paper.main(argv + ["--start", "grasped"], runner=FakeRunner()) == 0
+    assert any("] train " in line for line in capsys.readouterr().out.splitlines())

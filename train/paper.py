@@ -484,14 +484,15 @@ def main(argv=None, runner=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     runner = runner or Runner(args)
-    jobs = select(plan(args.target, args.seeds), args.stage, args.shard)
-    if args.start:
+    jobs = plan(args.target, args.seeds)
+    if args.start:  # filtered on the whole plan, before the stage: a training is kept by the cells that need it
         jobs = only_start(jobs, args.start)
     if args.rows:
         try:
             jobs = only_rows(jobs, args.target, args.rows)
         except ValueError as e:
             raise SystemExit(f"python -m train.paper: error: {e}")
+    jobs = select(jobs, args.stage, args.shard)
     if args.stage == "eval":  # the cells of a model not trained yet wait for a `--stage train` run
         untrained = [j for j in jobs if j.kind in ("eval", "fig3") and runner.result_path(j) is None]
         for j in untrained:
