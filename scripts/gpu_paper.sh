@@ -1,18 +1,19 @@
 #!/usr/bin/env bash
 # Issue 13: cells of a paper table in ONE lent-GPU call (carry: [".whl"]), with `train.paper`'s own resumable jobs
 # split over NPROC processes on the one GPU: first every training stage (`--stage train --shard k/N`), then every cell
-# (`--stage eval --shard k/N`). The cells' names hash the checkpoint and the eval settings, so the cells brought back
-# sit beside those made on the CPU here and `--write-only` writes the table from all of them.
+# (`--stage eval --shard k/N`). A cell's name hashes its model's recipe (train.paper's `Runner.recipe`: steps, demos,
+# batch, training flags) and the eval settings, not the checkpoint's bytes, so the finished cells of docs/data/paper
+# are copied into RUN/cells first and only the missing ones are made here; those brought back sit beside the CPU's
+# and `--write-only` writes the table from all of them.
 #   TARGET   table1 | table2 | table3 (default table2)
 #   ARGS     train.paper's settings; they must be those of the run they join (default: the CPU run of
 #            docs/paper.md, "--demo-episodes 32 --batch 32 --finetune-steps 3000")
-#   SEEDS    training seeds of the headline rows (default "0 1 2"). To join the CPU's seed 0, give SEEDS="1 2": a
-#            seed trained on both machines would have two checkpoints, and only the CPU's cells would be found here
+#   SEEDS    training seeds of the headline rows (default "0 1 2"); a seed's finished cells are not made again
 #   NPROC (4), BUDGET (570 s for the call), EVAL_T (seconds kept for the cells, 200)
 #   RUN (runs/paper). Its demos are made there with train.paper's seed and count (the CPU's 534 MB are too big to
 #   carry), so they match the CPU's up to the machines' float differences
-# $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call and
-# the meta.json of each checkpoint trained in it, paths relative to RUN), train.log and eval.log (each process's last
+# $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call,
+# each with the step and sha256 of the checkpoint it evaluated, paths relative to RUN), train.log and eval.log (each process's last
 # lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then `python -m train.paper TARGET ARGS --seeds
 # ... --write-only`.
 set -uo pipefail
@@ -23,6 +24,7 @@ ARGS="${ARGS:---demo-episodes 32 --batch 32 --finetune-steps 3000}"; SEEDS="${SE
 mkdir -p "$OUT_DIR" "$RUN/cells"; OUT_DIR="$(cd "$OUT_DIR" && pwd)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT_DIR/timings.txt" 2>/dev/null || true
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
+cp -n docs/data/paper/cells/*.json "$RUN/cells/" 2>/dev/null || true  # the finished cells: not made again
 touch "$RUN/cells/.start"
 # shellcheck disable=SC2086
 paper() { python -m train.paper "$TARGET" --run "$RUN" $ARGS --seeds $SEEDS --no-progress "$@"; }
@@ -46,13 +48,6 @@ for stage in train eval; do
   for k in $(seq 0 $((N - 1))); do echo "== $stage shard $k"; grep -v "Failed to import" "$RUN/${stage}_$k.log" | tail -6; done \
     > "$OUT_DIR/$stage.log"
 done
-# the cells made here and the meta.json of each stage's latest checkpoint trained here: a cell is found by its
-# checkpoint's (step, sha256), so the metas come too (not the 13 MB weights; evaluating anew needs those)
-(cd "$RUN" && { find cells -name '*.json' -newer cells/.start
-                PYTHONPATH="$OLDPWD${PYTHONPATH:+:$PYTHONPATH}" python -c "import sys; from train import checkpoint
-for d in sys.argv[1:]:
-    last = checkpoint.latest(d)
-    if last: print(last + '/meta.json')" $(find . -type d -name ckpt -newer cells/.start); } \
-   | tar -czf "$OUT_DIR/cells.tgz" -T -)
-echo "brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | grep -c '^cells/') cells, $(tar -tzf "$OUT_DIR/cells.tgz" \
-  | grep -c meta.json) checkpoint metas; here: tar -xzf cells.tgz -C $RUN --skip-old-files" | tee -a "$OUT_DIR/timings.txt"
+# the cells made here (each records the checkpoint it evaluated; the 13 MB weights stay there)
+(cd "$RUN" && find cells -name '*.json' -newer cells/.start | tar -czf "$OUT_DIR/cells.tgz" -T -)
+echo "brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | grep -c '^cells/') cells; here: tar -xzf cells.tgz -C $RUN --skip-old-files" | tee -a "$OUT_DIR/timings.txt"

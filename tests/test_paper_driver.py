@@ -3,6 +3,7 @@ table writer on fake results (the paper's numbers next to ours, paired compariso
 import csv
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -110,18 +111,29 @@ def test_runner_finds_finished_stages_and_cells(tmp_path):
     runner = paper.Runner(args)
     ex3 = Model("finetune", "Ex3")
     train, cell = paper.Job("train", ex3, 0), paper.Job("eval", ex3, 0, "stamp", Condition())
-    assert not runner.done(train) and not runner.done(cell) and runner.result_path(cell) is None
+    assert not runner.done(train) and not runner.done(cell) and runner.load(cell) is None
     _fake_stage(run, "finetune_Ex3", 0, 3)
     assert not runner.done(train)  # 3 of 5 steps: resumes
+    with pytest.raises(RuntimeError, match="has not reached 5 steps"):
+        runner._policy(cell)  # no cell from a model trained part way
     _fake_stage(run, "finetune_Ex3", 0, 5)
     assert runner.done(train) and not runner.done(cell)
     runner._write(cell, {"reached": [[1, 0, 0]] * 8, "stage_names": ["grasp", "stamp", "place"], "seed": 0})
     assert runner.done(cell) and runner.load(cell)["seed"] == 0
     assert os.path.basename(runner.result_path(cell)).startswith("finetune_Ex3_s0_stamp_home_with_")
-    other = paper.Runner(paper.parse_args(["table1", "--run", run, "--finetune-steps", "5", "--episodes", "9"]))
-    assert not other.done(cell)  # other eval settings: another cell
-    _fake_stage(run, "finetune_Ex3", 0, 6)
-    assert not runner.done(cell)  # a retrained model: its cells are evaluated again
+    for flags in (["--episodes", "9"], ["--finetune-steps", "6"], ["--batch", "7"], ["--demo-episodes", "3"],
+                  ["--train-args", "--ema 0"]):  # other eval settings, or another recipe: another cell
+        other = paper.Runner(paper.parse_args(["table1", "--run", run, "--finetune-steps", "5", "--episodes", "8",
+                                               *flags]))
+        assert not other.done(cell), flags
+    # the same recipe trained elsewhere (another machine rounds differently: other weights), or no checkpoint here at
+    # all (a fresh clone with the cells of docs/data/paper): the cell is the recipe's, and it is found
+    clone = str(tmp_path / "clone")
+    os.makedirs(os.path.join(clone, "cells"))
+    shutil.copy(runner.result_path(cell), os.path.join(clone, "cells"))
+    there = paper.Runner(paper.parse_args(["table1", "--run", clone, "--finetune-steps", "5", "--episodes", "8"]))
+    assert not there.trained(ex3, 0) and there.done(cell) and there.load(cell)["seed"] == 0
+    assert not there.done(paper.Job("eval", ex3, 1, "stamp", Condition()))  # seed 1: not evaluated
 
 
 def test_a_model_with_overrides_trains_apart_with_its_set(tmp_path):

@@ -204,20 +204,32 @@ class Runner:
         a = self.args
         return {"episodes": a.episodes, "eval_seed": a.eval_seed, "horizon": a.horizon, "exec_steps": a.exec_steps}
 
-    def result_path(self, job: Job) -> str | None:
+    def recipe(self, model: Model) -> dict:
+        """What a model's training is made of, beside its name and seed: the cells' key. A cell belongs to a recipe,
+        not to a checkpoint's bytes: training is deterministic on one machine, but another CPU (or a GPU) rounds
+        differently, so the same recipe gives other weights there, and a fresh clone has none of the run's
+        checkpoints. The checkpoint that was evaluated is recorded in the cell ("checkpoint")."""
+        a = self.args
+        made_here = lambda what: f"made in the run folder: {what}"  # noqa: E731  (the same in any run folder)
+        return {"config": a.config, "pretrained": a.pretrained or made_here(f"{self.steps['pretrain']} steps"),
+                "demos": a.demos or made_here(f"{a.demo_episodes} episodes per task"), "batch": a.batch,
+                "train_args": a.train_args, "steps": self.steps[model.kind]}
+
+    def result_path(self, job: Job) -> str:
         """RUN/cells/<model>_s<seed>_<task>_<condition>_<hash>.json (RUN/fig3/... for fig3); the hash covers the
-        checkpoint and the evaluation settings, so a retrained model or other settings make a new cell."""
-        ident = self.checkpoint_id(job.model, job.seed)
-        if ident is None:
-            return None
+        model's recipe (`recipe`: other steps, demos or training flags make a new cell) and the evaluation
+        settings."""
         settings = self.eval_settings() if job.kind == "eval" else {
             "episodes": self.args.fig3_episodes, "every": self.args.fig3_every, "eval_seed": self.args.eval_seed}
-        key = {"model": job.model.name, "seed": job.seed, "task": job.task, **ident, **settings,
+        key = {"model": job.model.name, "seed": job.seed, "task": job.task, **self.recipe(job.model), **settings,
                "condition": None if job.condition is None else dataclasses.asdict(job.condition)}
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
         tag = f"_{condition_tag(job.condition)}" if job.condition else ""
         folder = "cells" if job.kind == "eval" else "fig3"
         return os.path.join(self.run_dir, folder, f"{job.model.name}_s{job.seed}_{job.task}{tag}_{digest}.json")
+
+    def trained(self, model: Model, seed: int) -> bool:
+        return training_done(self.stage_dir(model, seed), self.steps[model.kind])
 
     def done(self, job: Job) -> bool:
         if job.kind == "demos":
@@ -225,13 +237,12 @@ class Runner:
         if job.kind == "pretrain":
             return bool(self.args.pretrained) or training_done(self.pretrained, self.steps["pretrain"])
         if job.kind == "train":
-            return training_done(self.stage_dir(job.model, job.seed), self.steps[job.model.kind])
-        path = self.result_path(job)
-        return path is not None and os.path.isfile(path)
+            return self.trained(job.model, job.seed)
+        return os.path.isfile(self.result_path(job))
 
     def load(self, job: Job) -> dict | None:
         path = self.result_path(job)
-        if path is None or not os.path.isfile(path):
+        if not os.path.isfile(path):
             return None
         with open(path) as f:
             return json.load(f)
@@ -301,10 +312,9 @@ class Runner:
         import numpy as np
         from train.evaluate import EvalConfig, make_rollout, run_episodes, task_salt, touch_modes
         from train.main import setup_jax
-        from train.trainer import load_policy
         setup_jax(self.args)
         a, t0 = self.args, time.perf_counter()
-        lp = load_policy(self.stage_dir(job.model, job.seed))
+        lp = self._policy(job)
         ecfg = EvalConfig(episodes=a.episodes, batch=min(a.eval_batch, a.episodes), horizon=a.horizon,
                           exec_steps=a.exec_steps, seed=a.eval_seed)
         modes = touch_modes(lp.cfg, ecfg)
@@ -323,7 +333,8 @@ class Runner:
         self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
                           "condition": dataclasses.asdict(job.condition), "train_step": lp.meta["step"],
                           "stage_names": list(env.stage_names), "reached": reached.astype(int).tolist(),
-                          "diag": diag, "seconds": round(time.perf_counter() - t0, 1), **self.eval_settings()})
+                          "diag": diag, "seconds": round(time.perf_counter() - t0, 1), **self.eval_settings(),
+                          "checkpoint": self.checkpoint_id(job.model, job.seed)})
 
     def _fig3(self, job, seconds_left):
         import jax
@@ -331,10 +342,9 @@ class Runner:
         from envs_mjx import scene as scene_lib
         from train import attention_mass
         from train.main import setup_jax
-        from train.trainer import load_policy
         setup_jax(self.args)
         a = self.args
-        lp = load_policy(self.stage_dir(job.model, job.seed))
+        lp = self._policy(job)
         env = self._env(job.task, lp.cfg.image_size, Condition())
         cache = os.path.join(self.run_dir, "fig3", f"frames_{job.task}_{lp.cfg.image_size}px_{a.fig3_episodes}ep_"
                                                    f"every{a.fig3_every}_seed{a.eval_seed}.npz")
@@ -348,7 +358,16 @@ class Runner:
         out = attention_mass.measure(lp, frames, "left_grasp" in env.stage_names, scene_lib.CAMERA_NAMES,
                                      jax.random.PRNGKey(a.eval_seed))
         self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
-                          "train_step": lp.meta["step"], **out})
+                          "train_step": lp.meta["step"], "checkpoint": self.checkpoint_id(job.model, job.seed),
+                          **out})
+
+    def _policy(self, job: Job):
+        """The trained model of `job` (its stage must have reached the planned steps: a cell is keyed by them)."""
+        from train.trainer import load_policy
+        if not self.trained(job.model, job.seed):
+            raise RuntimeError(f"{job.describe()}: its model has not reached {self.steps[job.model.kind]} steps in "
+                               f"{self.stage_dir(job.model, job.seed)} (train it first: --stage train)")
+        return load_policy(self.stage_dir(job.model, job.seed))
 
     def _write(self, job: Job, record: dict) -> None:
         path = self.result_path(job)
@@ -494,7 +513,8 @@ def main(argv=None, runner=None) -> int:
             raise SystemExit(f"python -m train.paper: error: {e}")
     jobs = select(jobs, args.stage, args.shard)
     if args.stage == "eval":  # the cells of a model not trained yet wait for a `--stage train` run
-        untrained = [j for j in jobs if j.kind in ("eval", "fig3") and runner.result_path(j) is None]
+        untrained = [j for j in jobs if j.kind in ("eval", "fig3") and not runner.done(j)
+                     and not runner.trained(j.model, j.seed)]
         for j in untrained:
             print(f"[paper] skipped (its model is not trained yet): {j.describe()}")
         jobs = [j for j in jobs if j not in untrained]
