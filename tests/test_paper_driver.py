@@ -417,3 +417,12 @@ def test_a_training_stage_with_rows_or_a_start_keeps_the_trainings_those_cells_n
     assert not [line for line in listed if "] eval " in line]
     assert paper.main(argv + ["--start", "grasped"], runner=FakeRunner()) == 0
     assert any("] train " in line for line in capsys.readouterr().out.splitlines())
+
+
+def test_a_training_whose_cells_are_all_done_is_not_run():
+    jobs = paper.only_rows(paper.plan("table1", [0, 1]), "table1", ["Ex0"])
+    runner = FakeRunner()
+    runner.finished |= {j for j in jobs if j.kind == "eval" and j.seed == 0}  # seed 0's cells came from elsewhere
+    kept = paper.without_idle_trainings(jobs, runner)
+    assert [(j.model.name, j.seed) for j in kept if j.kind == "train"] == [("finetune_Ex0", 1)]
+    assert [j for j in kept if j.kind != "train"] == [j for j in jobs if j.kind != "train"]

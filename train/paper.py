@@ -127,6 +127,13 @@ def _only_cells(jobs: list[Job], keep) -> list[Job]:
             or (j.kind == "train" and (j.model, j.seed) in needed)]
 
 
+def without_idle_trainings(jobs: list[Job], runner) -> list[Job]:
+    """`jobs` less the trainings whose cells are all done (the cells of a recipe made on another machine, or in an
+    earlier session whose run folder is gone: the training would make a checkpoint that nothing evaluates)."""
+    waiting = {(j.model, j.seed) for j in jobs if j.kind in ("eval", "fig3") and not runner.done(j)}
+    return [j for j in jobs if j.kind != "train" or (j.model, j.seed) in waiting]
+
+
 def execute(jobs: list[Job], runner, max_minutes: float | None = None, clock=time.monotonic, log=print) -> bool:
     """Run the jobs `runner` has not done yet, in order; with `max_minutes`, start none that would not fit (training
     stages get what is left and stop in time). Returns whether every job is done."""
@@ -511,7 +518,7 @@ def main(argv=None, runner=None) -> int:
             jobs = only_rows(jobs, args.target, args.rows)
         except ValueError as e:
             raise SystemExit(f"python -m train.paper: error: {e}")
-    jobs = select(jobs, args.stage, args.shard)
+    jobs = select(without_idle_trainings(jobs, runner), args.stage, args.shard)
     if args.stage == "eval":  # the cells of a model not trained yet wait for a `--stage train` run
         untrained = [j for j in jobs if j.kind in ("eval", "fig3") and not runner.done(j)
                      and not runner.trained(j.model, j.seed)]
