@@ -107,7 +107,8 @@ TABLE1 = Table(
                  ("Ex3@grasped", "VTLA"), ("Ex3@grasped", "RDP"),
                  ("Ex3@grasped", "Ex0@grasped"), ("Ex3+state@grasped", "Ex3@grasped"),
                  ("Ex3-zeros@grasped", "Ex3@grasped"), ("Ex3+state@grasped", "Ex0@grasped"),
-                 ("Ex3+state@grasped", "Ex3+state-zeros@grasped")),
+                 ("Ex3+state@grasped", "Ex3+state-zeros@grasped"), ("Ex3+state@grasped", "VTLA"),
+                 ("Ex3+state@grasped", "RDP")),
     paper={  # Table 1 of the paper; its stamp columns are Right Grasp -> Stamp -> Place
         "GO-1": {"unzip_bag": [1.0, 0.87, 0.87, 0.20], "stamp": [1.0, 0.80, 0.13],
                  "wipe_vase": [1.0, 0.93, 0.30, 0.07], "unscrew_lid": [1.0, 0.87, 0.27]},
