@@ -13,8 +13,8 @@
 #   RUN (runs/paper). Its demos are made there with train.paper's seed and count (the CPU's 534 MB are too big to
 #   carry), so they match the CPU's up to the machines' float differences
 # $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call,
-# each with the step and sha256 of the checkpoint it evaluated, paths relative to RUN), train.log and eval.log (each process's last
-# lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then `python -m train.paper TARGET ARGS --seeds
+# each with the step and sha256 of the checkpoint it evaluated, paths relative to RUN), train.log and eval.log (each
+# process's last lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then `python -m train.paper TARGET ARGS --seeds
 # ... --write-only`.
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
@@ -50,4 +50,5 @@ for stage in train eval; do
 done
 # the cells made here (each records the checkpoint it evaluated; the 13 MB weights stay there)
 (cd "$RUN" && find cells -name '*.json' -newer cells/.start | tar -czf "$OUT_DIR/cells.tgz" -T -)
-echo "brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | grep -c '^cells/') cells; here: tar -xzf cells.tgz -C $RUN --skip-old-files" | tee -a "$OUT_DIR/timings.txt"
+echo "brought back: $(tar -tzf "$OUT_DIR/cells.tgz" | grep -c '^cells/') cells; here: tar -xzf cells.tgz -C $RUN" \
+  "--skip-old-files" | tee -a "$OUT_DIR/timings.txt"

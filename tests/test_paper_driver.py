@@ -4,6 +4,7 @@ import csv
 import json
 import os
 import shutil
+import types
 
 import numpy as np
 import pytest
@@ -118,6 +119,8 @@ def test_runner_finds_finished_stages_and_cells(tmp_path):
         runner._policy(cell)  # no cell from a model trained part way
     _fake_stage(run, "finetune_Ex3", 0, 5)
     assert runner.done(train) and not runner.done(cell)
+    meta = checkpoint.read_meta(checkpoint.latest(os.path.join(run, "seed0", "finetune_Ex3", "ckpt")))
+    assert paper.evaluated(types.SimpleNamespace(meta=meta)) == {"step": 5, "sha256": meta["sha256"]}  # in the cell
     runner._write(cell, {"reached": [[1, 0, 0]] * 8, "stage_names": ["grasp", "stamp", "place"], "seed": 0})
     assert runner.done(cell) and runner.load(cell)["seed"] == 0
     assert os.path.basename(runner.result_path(cell)).startswith("finetune_Ex3_s0_stamp_home_with_")

@@ -170,6 +170,11 @@ def training_done(folder: str, steps: int) -> bool:
     return _step_of(checkpoint.latest(os.path.join(folder, "ckpt"))) >= steps
 
 
+def evaluated(lp) -> dict:
+    """{"step", "sha256"} of the checkpoint a loaded policy came from (recorded in its cells)."""
+    return {"step": int(lp.meta["step"]), "sha256": lp.meta["sha256"]}
+
+
 def condition_tag(c: Condition) -> str:
     return f"{c.start}_{c.touch}" + (f"_noise{c.sensor_noise:g}" if c.sensor_noise else "")
 
@@ -198,15 +203,6 @@ class Runner:
         names the stage folder by the variant alone)."""
         return os.path.join(self.run_dir, f"seed{seed}", model.tag, f"{model.kind}_{model.variant}")
 
-    def checkpoint_id(self, model: Model, seed: int) -> dict | None:
-        """{"step", "sha256"} of the stage's latest checkpoint (None before it has one)."""
-        from train import checkpoint
-        path = checkpoint.latest(os.path.join(self.stage_dir(model, seed), "ckpt"))
-        if path is None:
-            return None
-        meta = checkpoint.read_meta(path)
-        return {"step": int(meta["step"]), "sha256": meta["sha256"]}
-
     def eval_settings(self) -> dict:
         a = self.args
         return {"episodes": a.episodes, "eval_seed": a.eval_seed, "horizon": a.horizon, "exec_steps": a.exec_steps}
@@ -216,11 +212,11 @@ class Runner:
         not to a checkpoint's bytes: training is deterministic on one machine, but another CPU (or a GPU) rounds
         differently, so the same recipe gives other weights there, and a fresh clone has none of the run's
         checkpoints. The checkpoint that was evaluated is recorded in the cell ("checkpoint")."""
-        a = self.args
-        made_here = lambda what: f"made in the run folder: {what}"  # noqa: E731  (the same in any run folder)
-        return {"config": a.config, "pretrained": a.pretrained or made_here(f"{self.steps['pretrain']} steps"),
-                "demos": a.demos or made_here(f"{a.demo_episodes} episodes per task"), "batch": a.batch,
-                "train_args": a.train_args, "steps": self.steps[model.kind]}
+        a = self.args  # what the run folder makes is named by its settings, not its path: the same in any folder
+        return {"config": a.config,
+                "pretrained": a.pretrained or f"made in the run folder: {self.steps['pretrain']} steps",
+                "demos": a.demos or f"made in the run folder: {a.demo_episodes} episodes per task",
+                "batch": a.batch, "train_args": a.train_args, "steps": self.steps[model.kind]}
 
     def result_path(self, job: Job) -> str:
         """RUN/cells/<model>_s<seed>_<task>_<condition>_<hash>.json (RUN/fig3/... for fig3); the hash covers the
@@ -341,7 +337,7 @@ class Runner:
                           "condition": dataclasses.asdict(job.condition), "train_step": lp.meta["step"],
                           "stage_names": list(env.stage_names), "reached": reached.astype(int).tolist(),
                           "diag": diag, "seconds": round(time.perf_counter() - t0, 1), **self.eval_settings(),
-                          "checkpoint": self.checkpoint_id(job.model, job.seed)})
+                          "checkpoint": evaluated(lp)})
 
     def _fig3(self, job, seconds_left):
         import jax
@@ -365,8 +361,7 @@ class Runner:
         out = attention_mass.measure(lp, frames, "left_grasp" in env.stage_names, scene_lib.CAMERA_NAMES,
                                      jax.random.PRNGKey(a.eval_seed))
         self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
-                          "train_step": lp.meta["step"], "checkpoint": self.checkpoint_id(job.model, job.seed),
-                          **out})
+                          "train_step": lp.meta["step"], "checkpoint": evaluated(lp), **out})
 
     def _policy(self, job: Job):
         """The trained model of `job` (its stage must have reached the planned steps: a cell is keyed by them)."""
