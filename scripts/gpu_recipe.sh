@@ -22,8 +22,8 @@ for t in $TASKS; do
   [ -f "$RUN/demos_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
     --horizon 200 --chunk "${DEMOS:-256}" --out "$RUN/demos_$t" > "$RUN/gen_$t.log" 2>&1 &
 done
-SCENE_ARGS=""
-if [ "${SCENES:-8192}" -gt 0 ]; then  # rendered scenes for the probe's grounding co-training (train/grounding.py)
+SCENE_ARGS=""; SCENES="${SCENES:-8192}"
+if [ "$SCENES" -gt 0 ]; then  # rendered scenes for the probe's grounding co-training (train/grounding.py)
   for t in $TASKS; do
     [ -f "$RUN/scenes_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "$SCENES" --seed 1000 \
       --chunk 1024 --out "$RUN/scenes_$t" > "$RUN/scenes_$t.log" 2>&1 &
