@@ -14,8 +14,8 @@
 #   carry), so they match the CPU's up to the machines' float differences
 # $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call,
 # each with the step and sha256 of the checkpoint it evaluated, paths relative to RUN), train.log and eval.log (each
-# process's last lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then `python -m train.paper TARGET ARGS --seeds
-# ... --write-only`.
+# process's last lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then
+# `python -m train.paper TARGET ARGS --seeds ... --write-only`.
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU

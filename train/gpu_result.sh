@@ -4,7 +4,8 @@
 #   bash train/gpu_result.sh [OUT]      (OUT defaults to $OUT, else runs/gpu)
 # Every stage is resumable (demos reused, training resumes from checkpoints, finished eval parts kept):
 # if a call is cut off by a time limit, run the same command again on the same machine.
-# Pose targets relative to the state by default (docs/results.md, "Relative actions"); ACTIONS= (set, empty) for absolute.
+# Pose targets relative to the state by default (docs/results.md, "Relative actions"); ACTIONS= (set, empty) for
+# absolute.
 set -euo pipefail
 OUT_DIR="${1:-${OUT:-runs/gpu}}"
 RUN="${RUN:-runs/gpu_run}"          # kept between calls on a warm machine (ignored by git)
