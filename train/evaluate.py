@@ -3,7 +3,11 @@
 Schedule inside the loop (paper Sec. 3.3-3.4). The policy "ticks" every `exec_steps` control steps
 (default 1: every control step, 25 Hz). At each tick the fast stream samples a fresh action chunk from
 the current state and touch, and the first `exec_steps` actions of that chunk are executed (receding
-horizon; the rest of the chunk is discarded). The slow stream (cameras + instruction -> SlowCache) is
+horizon; the rest of the chunk is discarded). With `exec_steps_held` set, the number executed depends on the grip:
+`exec_steps` while both grippers are free, `exec_steps_held` while one holds something (proprioception only: its
+measured closure trails the last commanded closure by more than `HELD_GAP`, i.e. the fingers are blocked; on the
+scripted demos of the six tasks this agrees with the contact flag on 92-99% of the steps). The episode then ticks
+every control step and re-plans when the chunk in hand has run its budget. The slow stream (cameras + instruction -> SlowCache) is
 refreshed at a tick when the gate was inactive at the previous tick (1:1) or when the cache has served
 `slow_ratio` fast calls (3:1 while the gate is active). Only dual-stream variants (Ex3, Ex5, Ex7) run
 3:1; the others were trained 1:1 and run 1:1. Under vmap the refresh is a per-episode select, so the
@@ -22,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx.env import GRIP_DIMS
 from envs_mjx.rollout import Controller, run_episode
 from train import policy, temporal_ensemble
 from train.action_space import decode
@@ -41,11 +46,15 @@ class EvalConfig:
     demo_seed: int | None = None  # set: reset episode i from the demo key of `envs_mjx.generate --seed demo_seed`
     # (episode i of the demos, same scene) instead of a key drawn from `seed`: the "memorize" rung
     temporal_ensemble: float | None = None  # set: ACT's temporal ensembling with weight exp(-k * i) (exec_steps 1)
+    exec_steps_held: int | None = None  # set: actions executed per chunk while a gripper holds (exec_steps: while free)
 
     def __post_init__(self):
-        low = {"episodes": 1, "batch": 1, "horizon": 0, "exec_steps": 1, "slow_ratio": 1, "seed": 0}
+        low = {"episodes": 1, "batch": 1, "horizon": 0, "exec_steps": 1, "slow_ratio": 1, "seed": 0,
+               "exec_steps_held": 1}
         for name, lo in low.items():
             value = getattr(self, name)
+            if name == "exec_steps_held" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
                 raise ValueError(f"EvalConfig: {name}={value!r}: expected an integer >= {lo}")
         if self.demo_seed is not None and (not isinstance(self.demo_seed, (int, np.integer)) or self.demo_seed < 0):
@@ -59,6 +68,18 @@ class EvalConfig:
             if self.exec_steps != 1:
                 raise ValueError(f"EvalConfig: temporal_ensemble re-plans every control step: exec_steps must be 1, "
                                  f"not {self.exec_steps}")
+            if self.exec_steps_held is not None:
+                raise ValueError("EvalConfig: temporal_ensemble and exec_steps_held are two chunk schedules: set one")
+
+
+HELD_GAP = 0.1  # commanded minus measured closure (of 1 = fully closed) above which a gripper counts as holding
+
+
+def holding(state, last_action):
+    """[] bool: does either gripper hold something? Its fingers stop short of the closure last commanded
+    (`state`, `last_action`: [14], the layout of docs/interfaces.md; grip dims `envs_mjx.env.GRIP_DIMS`)."""
+    grip = jnp.asarray(GRIP_DIMS)
+    return jnp.max(last_action[grip] - state[grip]) > HELD_GAP
 
 
 def touch_modes(cfg: policy.Config, ecfg: EvalConfig) -> dict[str, float]:
@@ -81,7 +102,9 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
     normalization stats enter as traced arguments, not constants, so two models of one config compile to the
     same program (one compile per task and config, reused through the persistent compilation cache)."""
     horizon = ecfg.horizon or env.horizon
-    n_exec = max(1, min(ecfg.exec_steps, cfg.chunk))
+    held_schedule = ecfg.exec_steps_held is not None  # one action per tick, a re-plan when the budget is used
+    n_exec = 1 if held_schedule else max(1, min(ecfg.exec_steps, cfg.chunk))
+    budgets = (min(ecfg.exec_steps, cfg.chunk), min(ecfg.exec_steps_held or 1, cfg.chunk))  # (free, holding)
     ticks = max(1, horizon // n_exec)
     ratio = ecfg.slow_ratio if (cfg.dual_stream and cfg.uses_gate) else 1
 
@@ -99,17 +122,25 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
 
     def policy_controller(params, stats, key, keep_prob) -> Controller:
         """The policy as the episode's controller: each tick a fresh chunk from the fast stream (on a SlowCache
-        refreshed by the schedule), of which the first `n_exec` actions run."""
+        refreshed by the schedule), of which the first `n_exec` actions run; under the held schedule, each tick one
+        action of the chunk in hand, and a fresh chunk when it has run its budget (free or holding)."""
         def slow(s):
             return policy.slow_stream(params, slow_inputs(s.obs), cfg, compute)
 
-        def init(s):  # (cache, fast calls it has served, gate on at the last tick, key, temporal ensemble or None)
+        def init(s):
+            """(cache, fast calls it has served, gate on at the last tick, key, temporal ensemble or None, the
+            chunk in hand or None): the last is (chunk [H, 14], actions of it executed, its gate prob) under
+            the held schedule, its count at H so that the first tick plans."""
             cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: slow(s)))
             ens = None if ecfg.temporal_ensemble is None else temporal_ensemble.init(cfg.chunk, cfg.action_dim)
-            return cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key, ens
+            hand = None
+            if held_schedule:
+                hand = (jnp.zeros((cfg.chunk, cfg.action_dim)), jnp.asarray(cfg.chunk, jnp.int32), jnp.zeros(()))
+            return cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key, ens, hand
 
-        def act(carry, s):
-            cache, since, gate_on, key, ens = carry
+        def plan(cache, since, gate_on, key, s):
+            """One fast-stream call (on a SlowCache the schedule refreshes or keeps): (chunk [H, 14] absolute
+            targets, (cache, since, gate_on, key) after it, info)."""
             key, k_fast, k_drop = jax.random.split(key, 3)
             refresh = jnp.logical_or(~gate_on, since >= ratio)
             cache = jax.lax.cond(refresh, lambda: slow(s), lambda: cache)
@@ -118,16 +149,33 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep, stats), k_fast, cfg, compute)
             chunk = decode(actions[0], s.obs["state"], stats)  # [H, 14] absolute targets
             gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
-            info = {"gate_prob": prob[0], "gate_on": gate_on, "slow_refresh": refresh}
-            if ecfg.temporal_ensemble is not None:  # n_exec == 1: the weighted mean over the chunks so far
-                action, ens = temporal_ensemble.step(ens, chunk, ecfg.temporal_ensemble)
-                chunk = action[None]
-            return chunk[:n_exec], (cache, since, gate_on, key, ens), info
+            info = {"gate_prob": prob[0], "gate_on": gate_on, "slow_refresh": refresh, "planned": jnp.ones((), bool)}
+            return chunk, (cache, since, gate_on, key), info
+
+        def act(carry, s):
+            cache, since, gate_on, key, ens, hand = carry
+            chunk, planner, info = plan(cache, since, gate_on, key, s)
+            if hand is None:
+                if ecfg.temporal_ensemble is not None:  # n_exec == 1: the weighted mean over the chunks so far
+                    action, ens = temporal_ensemble.step(ens, chunk, ecfg.temporal_ensemble)
+                    chunk = action[None]
+                return chunk[:n_exec], (*planner, ens, None), info
+            old, used, old_prob = hand
+            budget = jnp.where(holding(s.obs["state"], old[jnp.maximum(used - 1, 0)]), budgets[1], budgets[0])
+            replan = used >= budget
+            planner = jax.tree.map(lambda new, cur: jnp.where(replan, new, cur), planner, (cache, since, gate_on, key))
+            chunk = jnp.where(replan, chunk, old)
+            used = jnp.where(replan, 0, used)
+            prob = jnp.where(replan, info["gate_prob"], old_prob)
+            info = {"gate_prob": prob, "gate_on": planner[2], "slow_refresh": info["slow_refresh"] & replan,
+                    "planned": replan}
+            return chunk[used][None], (*planner, ens, (chunk, used + 1, prob)), info
 
         return Controller(init, act)
 
     def frame(s, action, nxt, info):
-        out = {"gate_on": info["gate_on"], "in_contact": nxt.obs["contact"] > 0.5, "slow_refresh": info["slow_refresh"]}
+        out = {"gate_on": info["gate_on"], "in_contact": nxt.obs["contact"] > 0.5, "slow_refresh": info["slow_refresh"],
+               "planned": info["planned"]}
         if record:
             out["video"] = {"images": nxt.obs["images"], "force6d": nxt.obs["tactile"]["force6d"],
                             "contact": nxt.obs["contact"], "gate_prob": info["gate_prob"], "gate_on": info["gate_on"],
@@ -144,7 +192,8 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
         diag = {"gate_on": gate_on.sum().astype(jnp.float32) / steps,
                 "contact": contact.sum().astype(jnp.float32) / steps,
                 "gate_agrees": (gate_on == contact).sum().astype(jnp.float32) / steps,
-                "slow_calls": frames["slow_refresh"][::n_exec].sum().astype(jnp.float32) / ticks}
+                "slow_calls": frames["slow_refresh"].sum().astype(jnp.float32) / frames["planned"].sum(),
+                "plans_per_step": frames["planned"][::n_exec].sum().astype(jnp.float32) / steps}
         reached = s.success  # sticky: every sub-stage the episode ever reached
         extra = ((frames["video"],) if record else ()) + ((frames["probe"],) if probe is not None else ())
         return (reached, diag) + extra

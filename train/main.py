@@ -110,6 +110,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--temporal-ensemble", type=float, default=None, metavar="K",
                    help="ACT's temporal ensembling (train/temporal_ensemble.py): re-plan every step and execute the "
                         "mean of all chunks' predictions, weights exp(-K * i) from the oldest; needs --exec-steps 1")
+    g.add_argument("--exec-steps-held", type=int, default=None, metavar="K",
+                   help="actions executed per chunk while a gripper holds something (its measured closure trails the "
+                        "command: proprioception only); --exec-steps then applies while both grippers are free")
     g.add_argument("--touch", nargs="+", default=None, choices=["with", "zeros", "dropout"],
                    help="touch conditions at inference (default: all three)")
     g.add_argument("--eval-seed", type=int, default=None, metavar="S",
@@ -136,7 +139,8 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
               "--steps": (args.steps, 1), "--batch": (args.batch, 1), "--ckpt-every": (args.ckpt_every, 0),
               "--aug-shift": (args.aug_shift, 0), "--episodes": (args.episodes, 1), "--eval-batch": (args.eval_batch, 1),
               "--grounding-batch": (args.grounding_batch, 1),
-              "--horizon": (args.horizon, 0), "--exec-steps": (args.exec_steps, 1), "--eval-seed": (args.eval_seed, 0),
+              "--horizon": (args.horizon, 0), "--exec-steps": (args.exec_steps, 1),
+              "--exec-steps-held": (args.exec_steps_held, 1), "--eval-seed": (args.eval_seed, 0),
               "--on-demos": (args.on_demos, 0), "--video": (args.video, 0)}
     for flag, (value, low) in counts.items():
         if value is not None and value < low:
@@ -151,6 +155,8 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
             p.error(f"{flag} {value}: expected a finite number {allowed}")
     if args.temporal_ensemble is not None and args.exec_steps != 1:
         p.error(f"--temporal-ensemble re-plans every control step: pass --exec-steps 1 (got {args.exec_steps})")
+    if args.temporal_ensemble is not None and args.exec_steps_held is not None:
+        p.error("--temporal-ensemble and --exec-steps-held are two chunk schedules: pass one")
     configs = sorted(policy.model_config_lib.CONFIGS)
     if args.config not in configs:
         p.error(f"--config {args.config!r}: expected one of {', '.join(configs)}")
@@ -402,7 +408,8 @@ def eval_config(args):
     from train.evaluate import EvalConfig
     return EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
                       exec_steps=args.exec_steps, seed=1000 + args.seed if args.eval_seed is None else args.eval_seed,
-                      demo_seed=args.on_demos, temporal_ensemble=args.temporal_ensemble)
+                      demo_seed=args.on_demos, temporal_ensemble=args.temporal_ensemble,
+                      exec_steps_held=args.exec_steps_held)
 
 
 def stage_eval(args, models: list[str] | None = None) -> list[dict]:

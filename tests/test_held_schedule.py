@@ -1,0 +1,94 @@
+"""The held chunk schedule (train/evaluate.py, `EvalConfig.exec_steps_held`): `exec_steps` actions per chunk while
+both grippers are free, `exec_steps_held` while one holds (its measured closure trails the command), on a toy env
+whose state is the last action executed."""
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from atvla_jax import config
+from envs_mjx.env import GRIP_DIMS, State
+from train import policy
+from train.evaluate import EvalConfig, holding, make_rollout
+from train.normalization import NormStats
+
+TINY = config.get("sim_small", variant="Ex0", slow_layers=1, expert_layers=1, chunk=4, slow_width=32, slow_heads=2, slow_kv_heads=2,
+                  slow_head_dim=16, expert_width=32, expert_heads=2, expert_kv_heads=1, expert_head_dim=16,
+                  tactile_hidden=32, time_embed_dim=16, max_text_tokens=8)
+GRIP = np.asarray(GRIP_DIMS)
+
+
+class ArmEnv:
+    """The state is the last action executed; from step `hold_from` on, the grippers stop 0.5 short of their
+    command (an object between the fingers)."""
+
+    horizon, stage_names, n_stages = 8, ("grasp",), 1
+
+    def __init__(self, hold_from: int):
+        self.hold_from, self.spec = hold_from, SimpleNamespace(name="pick_place", contact_stage=None)
+
+    def _state(self, t, state):
+        s = TINY.image_size
+        obs = {"images": jnp.full((3, s, s, 3), 0.5), "instruction": jnp.arange(1, 9, dtype=jnp.int32),
+               "state": state, "contact": jnp.zeros(()), "privileged": jnp.zeros(8)}
+        return State(data={"t": t}, obs=obs, success=jnp.zeros(1, bool), stage=jnp.zeros((), jnp.int32), params={},
+                     task_state={}, reward=jnp.zeros(()), done=jnp.zeros((), bool), info={"step": t})
+
+    def reset(self, key):
+        return self._state(jnp.zeros((), jnp.int32), jnp.zeros(14))
+
+    def step(self, state, action):
+        t = state.data["t"] + 1
+        short = jnp.where(t >= self.hold_from, 0.5, 0.0)
+        return self._state(t, action.at[GRIP].add(-short))
+
+
+def _rollout(ecfg, hold_from):
+    stats = NormStats(*(np.zeros(14, np.float32) if i % 2 == 0 else np.ones(14, np.float32) for i in range(4)))
+    rollout = make_rollout(ArmEnv(hold_from), TINY, ecfg, stats, probe=lambda s: s.obs["state"])
+    keys = jax.random.split(jax.random.key(1), 2)
+    return rollout(policy.init_params(jax.random.key(0), TINY), keys, keys, jnp.float32(1.0))
+
+
+def test_holding_is_the_fingers_stopping_short_of_their_command():
+    action = np.zeros(14, np.float32)
+    action[GRIP] = [0.0, 1.0]
+    state = action.copy()
+    assert not bool(holding(jnp.asarray(state), jnp.asarray(action)))  # closed on nothing: measured = command
+    state[GRIP[1]] = 0.6  # the right fingers stop at 0.6 of a full close
+    assert bool(holding(jnp.asarray(state), jnp.asarray(action)))
+    state[GRIP[1]] = 0.95  # within the gap: still closing or on nothing
+    assert not bool(holding(jnp.asarray(state), jnp.asarray(action)))
+
+
+def test_equal_budgets_are_the_fixed_schedule_exactly():
+    """Free = holding = 2 runs the same actions as 2 per chunk (same keys, same chunks, same slow refreshes)."""
+    fixed = _rollout(EvalConfig(episodes=2, batch=2, exec_steps=2), hold_from=3)
+    held = _rollout(EvalConfig(episodes=2, batch=2, exec_steps=2, exec_steps_held=2), hold_from=3)
+    np.testing.assert_array_equal(np.asarray(fixed[2]), np.asarray(held[2]))  # every executed action
+    for k in ("slow_calls", "plans_per_step"):
+        np.testing.assert_array_equal(np.asarray(fixed[1][k]), np.asarray(held[1][k]))
+    np.testing.assert_allclose(np.asarray(held[1]["plans_per_step"]), 0.5)
+
+
+@pytest.mark.parametrize("hold_from, plans", [(99, [0, 4]), (0, [0, 1, 2, 3, 4, 5, 6, 7]), (3, [0, 3, 4, 5, 6, 7])])
+def test_the_budget_follows_the_grip(hold_from, plans):
+    """4 actions per chunk while free, 1 while holding: a fresh chunk at the steps `plans` of 8."""
+    reached, diag, states = _rollout(EvalConfig(episodes=2, batch=2, exec_steps=4, exec_steps_held=1), hold_from)
+    np.testing.assert_allclose(np.asarray(diag["plans_per_step"]), len(plans) / 8)
+    # within a chunk the actions differ step to step; a held chunk's first action is where a plan happened: the
+    # executed sequence matches the fixed 4-per-chunk run exactly up to the first plan that one does not make
+    fixed = _rollout(EvalConfig(episodes=2, batch=2, exec_steps=4), hold_from)[2]
+    first_extra = next((p for p in plans if p % 4), 8)
+    np.testing.assert_array_equal(np.asarray(states)[:, :first_extra], np.asarray(fixed)[:, :first_extra])
+    if first_extra < 8:
+        assert not np.array_equal(np.asarray(states)[:, first_extra], np.asarray(fixed)[:, first_extra])
+
+
+def test_bad_held_budgets_are_refused():
+    with pytest.raises(ValueError, match="exec_steps_held"):
+        EvalConfig(exec_steps_held=0)
+    with pytest.raises(ValueError, match="two chunk schedules"):
+        EvalConfig(exec_steps=1, temporal_ensemble=0.01, exec_steps_held=2)
