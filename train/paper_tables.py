@@ -73,9 +73,14 @@ def _finetune(variant: str) -> Model:
     return Model("finetune", variant)
 
 
-# Ex3 with the state token kept beside the tactile one as the active query in contact (not the paper's switch): on
-# the default run it kept all of the pretrained skill where the switch lost some (docs/results.md)
-EX3_KEEP_STATE = Model("finetune", "Ex3", ("keep_state_in_contact=true",), "keep_state")
+def _keep_state(variant: str) -> Model:
+    """A gated variant with the state token kept beside the tactile one as the active query in contact (not the
+    paper's switch): on the default run it kept all of the pretrained skill where the switch lost some
+    (docs/results.md)."""
+    return Model("finetune", variant, ("keep_state_in_contact=true",), "keep_state")
+
+
+EX3_KEEP_STATE = _keep_state("Ex3")
 
 
 VANILLA = Condition(touch="none")
@@ -161,9 +166,13 @@ def _ablation_row(name: str) -> Row:
 
 TABLE3 = Table(
     name="table3", title="Table 3: ablation (components x tactile format), overall success", tasks=CONTACT_TASKS,
-    columns="overall", rows=tuple(_ablation_row(v) for v in VARIANTS),
+    columns="overall",
+    rows=tuple(_ablation_row(v) for v in VARIANTS) + tuple(  # the gated rows without the query switch
+        Row(f"{v}+state", f"{v}: gate + adaptive cross-attention, {VARIANTS[v].tactile_format}, state token kept in "
+            "contact (beyond the paper)", _keep_state(v), Condition()) for v in ("Ex3", "Ex5", "Ex7")),
     comparisons=(("Ex1", "Ex0"), ("Ex2", "Ex0"), ("Ex3", "Ex2"), ("Ex3", "Ex0"), ("Ex5", "Ex4"), ("Ex7", "Ex6"),
-                 ("Ex3", "Ex5"), ("Ex5", "Ex7")),
+                 ("Ex3", "Ex5"), ("Ex5", "Ex7"), ("Ex3+state", "Ex0"), ("Ex5+state", "Ex4"), ("Ex7+state", "Ex6"),
+                 ("Ex5+state", "Ex5"), ("Ex7+state", "Ex7")),
     paper={name: dict(zip((*CONTACT_TASKS, "avg"), values)) for name, values in {
         "Ex0": (0.20, 0.33, 0.07, 0.27, 0.22), "Ex1": (0.07, 0.13, 0.07, 0.20, 0.13),
         "Ex2": (0.27, 0.40, 0.53, 0.33, 0.39), "Ex3": (0.33, 0.46, 0.67, 0.53, 0.50),
