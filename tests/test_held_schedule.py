@@ -1,6 +1,7 @@
 """The held chunk schedule (train/evaluate.py, `EvalConfig.exec_steps_held`): `exec_steps` actions per chunk while
 both grippers are free, `exec_steps_held` while one holds (its measured closure trails the command), on a toy env
 whose state is the last action executed."""
+import dataclasses
 from types import SimpleNamespace
 
 import jax
@@ -45,11 +46,11 @@ class ArmEnv:
         return self._state(t, action.at[GRIP].add(-short))
 
 
-def _rollout(ecfg, hold_from):
+def _rollout(ecfg, hold_from, cfg=TINY):
     stats = NormStats(*(np.zeros(14, np.float32) if i % 2 == 0 else np.ones(14, np.float32) for i in range(4)))
-    rollout = make_rollout(ArmEnv(hold_from), TINY, ecfg, stats, probe=lambda s: s.obs["state"])
+    rollout = make_rollout(ArmEnv(hold_from), cfg, ecfg, stats, probe=lambda s: s.obs["state"])
     keys = jax.random.split(jax.random.key(1), 2)
-    return rollout(policy.init_params(jax.random.key(0), TINY), keys, keys, jnp.float32(1.0))
+    return rollout(policy.init_params(jax.random.key(0), cfg), keys, keys, jnp.float32(1.0))
 
 
 def test_holding_is_the_fingers_stopping_short_of_their_command():
@@ -85,6 +86,20 @@ def test_the_budget_follows_the_grip(hold_from, plans):
     np.testing.assert_array_equal(np.asarray(states)[:, :first_extra], np.asarray(fixed)[:, :first_extra])
     if first_extra < 8:
         assert not np.array_equal(np.asarray(states)[:, first_extra], np.asarray(fixed)[:, first_extra])
+
+
+def test_the_grip_is_read_every_gcd_of_the_budgets():
+    """Chunks of 8, 8 actions free and 4 holding: a tick every 4 steps (the compute of 4 per chunk). Holding from
+    step 3 on re-plans at step 4, the first tick that sees it (plans at 0 and 4 of 8); free, only at 0."""
+    cfg, ecfg = dataclasses.replace(TINY, chunk=8), EvalConfig(episodes=2, batch=2, exec_steps=8, exec_steps_held=4)
+    reached, diag, states = _rollout(ecfg, hold_from=3, cfg=cfg)
+    np.testing.assert_allclose(np.asarray(diag["plans_per_step"]), 2 / 8)
+    free = _rollout(ecfg, hold_from=99, cfg=cfg)
+    np.testing.assert_allclose(np.asarray(free[1]["plans_per_step"]), 1 / 8)
+    arm = np.setdiff1d(np.arange(14), GRIP)  # the grip dims also carry the env's 0.5 short of the command
+    held_arm, free_arm = np.asarray(states)[..., arm], np.asarray(free[2])[..., arm]
+    np.testing.assert_array_equal(held_arm[:, :4], free_arm[:, :4])  # one chunk until the tick at step 4
+    assert not np.array_equal(held_arm[:, 4], free_arm[:, 4])
 
 
 def test_bad_held_budgets_are_refused():

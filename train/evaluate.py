@@ -7,7 +7,8 @@ horizon; the rest of the chunk is discarded). With `exec_steps_held` set, the nu
 `exec_steps` while both grippers are free, `exec_steps_held` while one holds something (proprioception only: its
 measured closure trails the last commanded closure by more than `HELD_GAP`, i.e. the fingers are blocked; on the
 scripted demos of the six tasks this agrees with the contact flag on 92-99% of the steps). The episode then ticks
-every control step and re-plans when the chunk in hand has run its budget. The slow stream (cameras + instruction -> SlowCache) is
+every gcd(exec_steps, exec_steps_held) control steps (4 for 16 and 4: the compute of 4 per chunk), executing that
+many actions of the chunk in hand, and re-plans at a tick where the chunk has run its budget. The slow stream (cameras + instruction -> SlowCache) is
 refreshed at a tick when the gate was inactive at the previous tick (1:1) or when the cache has served
 `slow_ratio` fast calls (3:1 while the gate is active). Only dual-stream variants (Ex3, Ex5, Ex7) run
 3:1; the others were trained 1:1 and run 1:1. Under vmap the refresh is a per-episode select, so the
@@ -21,6 +22,7 @@ step the whole touch reading is lost (zeroed) with probability `dropout_p`.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -102,9 +104,9 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
     normalization stats enter as traced arguments, not constants, so two models of one config compile to the
     same program (one compile per task and config, reused through the persistent compilation cache)."""
     horizon = ecfg.horizon or env.horizon
-    held_schedule = ecfg.exec_steps_held is not None  # one action per tick, a re-plan when the budget is used
-    n_exec = 1 if held_schedule else max(1, min(ecfg.exec_steps, cfg.chunk))
     budgets = (min(ecfg.exec_steps, cfg.chunk), min(ecfg.exec_steps_held or 1, cfg.chunk))  # (free, holding)
+    held_schedule = ecfg.exec_steps_held is not None  # ticks of gcd(budgets) actions, a re-plan when one is used
+    n_exec = math.gcd(*budgets) if held_schedule else max(1, min(ecfg.exec_steps, cfg.chunk))
     ticks = max(1, horizon // n_exec)
     ratio = ecfg.slow_ratio if (cfg.dual_stream and cfg.uses_gate) else 1
 
@@ -122,8 +124,8 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
 
     def policy_controller(params, stats, key, keep_prob) -> Controller:
         """The policy as the episode's controller: each tick a fresh chunk from the fast stream (on a SlowCache
-        refreshed by the schedule), of which the first `n_exec` actions run; under the held schedule, each tick one
-        action of the chunk in hand, and a fresh chunk when it has run its budget (free or holding)."""
+        refreshed by the schedule), of which the first `n_exec` actions run; under the held schedule, each tick the
+        next `n_exec` actions of the chunk in hand, and a fresh chunk when it has run its budget (free or holding)."""
         def slow(s):
             return policy.slow_stream(params, slow_inputs(s.obs), cfg, compute)
 
@@ -169,7 +171,8 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             prob = jnp.where(replan, info["gate_prob"], old_prob)
             info = {"gate_prob": prob, "gate_on": planner[2], "slow_refresh": info["slow_refresh"] & replan,
                     "planned": replan}
-            return chunk[used][None], (*planner, ens, (chunk, used + 1, prob)), info
+            actions = jax.lax.dynamic_slice_in_dim(chunk, used, n_exec)
+            return actions, (*planner, ens, (chunk, used + n_exec, prob)), info
 
         return Controller(init, act)
 
