@@ -1,6 +1,7 @@
 """The held chunk schedule (train/evaluate.py, `EvalConfig.exec_steps_held`): `exec_steps` actions per chunk while
-both grippers are free, `exec_steps_held` while one holds (its measured closure trails the command), on a toy env
-whose state is the last action executed."""
+both grippers are free, `exec_steps_held` while one holds (its measured closure trails the command), the grip read
+when a chunk is planned (`held_switch="plan"`) or at every tick ("tick"), on a toy env whose state is the last
+action executed."""
 import dataclasses
 from types import SimpleNamespace
 
@@ -74,10 +75,14 @@ def test_equal_budgets_are_the_fixed_schedule_exactly():
     np.testing.assert_allclose(np.asarray(held[1]["plans_per_step"]), 0.5)
 
 
-@pytest.mark.parametrize("hold_from, plans", [(99, [0, 4]), (0, [0, 1, 2, 3, 4, 5, 6, 7]), (3, [0, 3, 4, 5, 6, 7])])
-def test_the_budget_follows_the_grip(hold_from, plans):
+@pytest.mark.parametrize("switch, hold_from, plans", [
+    ("tick", 99, [0, 4]), ("tick", 0, [0, 1, 2, 3, 4, 5, 6, 7]), ("tick", 3, [0, 3, 4, 5, 6, 7]),
+    # "plan": the chunk planned at 0 (grippers free) keeps its 4 whenever the hold starts
+    ("plan", 99, [0, 4]), ("plan", 0, [0, 4, 5, 6, 7]), ("plan", 3, [0, 4, 5, 6, 7])])
+def test_the_budget_follows_the_grip(switch, hold_from, plans):
     """4 actions per chunk while free, 1 while holding: a fresh chunk at the steps `plans` of 8."""
-    reached, diag, states = _rollout(EvalConfig(episodes=2, batch=2, exec_steps=4, exec_steps_held=1), hold_from)
+    ecfg = EvalConfig(episodes=2, batch=2, exec_steps=4, exec_steps_held=1, held_switch=switch)
+    reached, diag, states = _rollout(ecfg, hold_from)
     np.testing.assert_allclose(np.asarray(diag["plans_per_step"]), len(plans) / 8)
     # within a chunk the actions differ step to step; a held chunk's first action is where a plan happened: the
     # executed sequence matches the fixed 4-per-chunk run exactly up to the first plan that one does not make
@@ -91,7 +96,8 @@ def test_the_budget_follows_the_grip(hold_from, plans):
 def test_the_grip_is_read_every_gcd_of_the_budgets():
     """Chunks of 8, 8 actions free and 4 holding: a tick every 4 steps (the compute of 4 per chunk). Holding from
     step 3 on re-plans at step 4, the first tick that sees it (plans at 0 and 4 of 8); free, only at 0."""
-    cfg, ecfg = dataclasses.replace(TINY, chunk=8), EvalConfig(episodes=2, batch=2, exec_steps=8, exec_steps_held=4)
+    cfg = dataclasses.replace(TINY, chunk=8)
+    ecfg = EvalConfig(episodes=2, batch=2, exec_steps=8, exec_steps_held=4, held_switch="tick")
     reached, diag, states = _rollout(ecfg, hold_from=3, cfg=cfg)
     np.testing.assert_allclose(np.asarray(diag["plans_per_step"]), 2 / 8)
     free = _rollout(ecfg, hold_from=99, cfg=cfg)
@@ -105,5 +111,7 @@ def test_the_grip_is_read_every_gcd_of_the_budgets():
 def test_bad_held_budgets_are_refused():
     with pytest.raises(ValueError, match="exec_steps_held"):
         EvalConfig(exec_steps_held=0)
+    with pytest.raises(ValueError, match="held_switch"):
+        EvalConfig(exec_steps_held=2, held_switch="later")
     with pytest.raises(ValueError, match="two chunk schedules"):
         EvalConfig(exec_steps=1, temporal_ensemble=0.01, exec_steps_held=2)

@@ -8,7 +8,9 @@ horizon; the rest of the chunk is discarded). With `exec_steps_held` set, the nu
 measured closure trails the last commanded closure by more than `HELD_GAP`, i.e. the fingers are blocked; on the
 scripted demos of the six tasks this agrees with the contact flag on 92-99% of the steps). The episode then ticks
 every gcd(exec_steps, exec_steps_held) control steps (4 for 16 and 4: the compute of 4 per chunk), executing that
-many actions of the chunk in hand, and re-plans at a tick where the chunk has run its budget. The slow stream (cameras + instruction -> SlowCache) is
+many actions of the chunk in hand, and re-plans at a tick where the chunk has run its budget. `held_switch` says
+when the grip is read: "plan" (default) sets each chunk's budget when it is planned, so a grasp that closes
+during a free chunk does not cut it short; "tick" reads it at every tick, so a closing grasp re-plans at once. The slow stream (cameras + instruction -> SlowCache) is
 refreshed at a tick when the gate was inactive at the previous tick (1:1) or when the cache has served
 `slow_ratio` fast calls (3:1 while the gate is active). Only dual-stream variants (Ex3, Ex5, Ex7) run
 3:1; the others were trained 1:1 and run 1:1. Under vmap the refresh is a per-episode select, so the
@@ -49,6 +51,7 @@ class EvalConfig:
     # (episode i of the demos, same scene) instead of a key drawn from `seed`: the "memorize" rung
     temporal_ensemble: float | None = None  # set: ACT's temporal ensembling with weight exp(-k * i) (exec_steps 1)
     exec_steps_held: int | None = None  # set: actions executed per chunk while a gripper holds (exec_steps: while free)
+    held_switch: str = "plan"  # when the grip sets the budget: "plan" (each chunk's, when it is planned) or "tick"
 
     def __post_init__(self):
         low = {"episodes": 1, "batch": 1, "horizon": 0, "exec_steps": 1, "slow_ratio": 1, "seed": 0,
@@ -61,6 +64,8 @@ class EvalConfig:
                 raise ValueError(f"EvalConfig: {name}={value!r}: expected an integer >= {lo}")
         if self.demo_seed is not None and (not isinstance(self.demo_seed, (int, np.integer)) or self.demo_seed < 0):
             raise ValueError(f"EvalConfig: demo_seed={self.demo_seed!r}: expected None or an integer >= 0")
+        if self.held_switch not in ("plan", "tick"):
+            raise ValueError(f"EvalConfig: held_switch={self.held_switch!r}: expected 'plan' or 'tick'")
         if not 0.0 <= self.dropout_p <= 1.0:
             raise ValueError(f"EvalConfig: dropout_p={self.dropout_p!r}: expected a probability in [0, 1]")
         if self.temporal_ensemble is not None:
@@ -131,13 +136,14 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
 
         def init(s):
             """(cache, fast calls it has served, gate on at the last tick, key, temporal ensemble or None, the
-            chunk in hand or None): the last is (chunk [H, 14], actions of it executed, its gate prob) under
-            the held schedule, its count at H so that the first tick plans."""
+            chunk in hand or None): the last is (chunk [H, 14], actions of it executed, its gate prob, its budget)
+            under the held schedule, its count at H so that the first tick plans."""
             cache = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: slow(s)))
             ens = None if ecfg.temporal_ensemble is None else temporal_ensemble.init(cfg.chunk, cfg.action_dim)
             hand = None
             if held_schedule:
-                hand = (jnp.zeros((cfg.chunk, cfg.action_dim)), jnp.asarray(cfg.chunk, jnp.int32), jnp.zeros(()))
+                hand = (jnp.zeros((cfg.chunk, cfg.action_dim)), jnp.asarray(cfg.chunk, jnp.int32), jnp.zeros(()),
+                        jnp.asarray(budgets[0], jnp.int32))
             return cache, jnp.zeros((), jnp.int32), jnp.zeros((), bool), key, ens, hand
 
         def plan(cache, since, gate_on, key, s):
@@ -162,9 +168,10 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
                     action, ens = temporal_ensemble.step(ens, chunk, ecfg.temporal_ensemble)
                     chunk = action[None]
                 return chunk[:n_exec], (*planner, ens, None), info
-            old, used, old_prob = hand
+            old, used, old_prob, old_budget = hand
             budget = jnp.where(holding(s.obs["state"], old[jnp.maximum(used - 1, 0)]), budgets[1], budgets[0])
-            replan = used >= budget
+            replan = used >= (budget if ecfg.held_switch == "tick" else old_budget)
+            budget = jnp.where(replan, budget, old_budget)  # "plan": the new chunk's, read as it is planned
             planner = jax.tree.map(lambda new, cur: jnp.where(replan, new, cur), planner, (cache, since, gate_on, key))
             chunk = jnp.where(replan, chunk, old)
             used = jnp.where(replan, 0, used)
@@ -172,7 +179,7 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             info = {"gate_prob": prob, "gate_on": planner[2], "slow_refresh": info["slow_refresh"] & replan,
                     "planned": replan}
             actions = jax.lax.dynamic_slice_in_dim(chunk, used, n_exec)
-            return actions, (*planner, ens, (chunk, used + n_exec, prob)), info
+            return actions, (*planner, ens, (chunk, used + n_exec, prob, budget)), info
 
         return Controller(init, act)
 

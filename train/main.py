@@ -113,6 +113,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--exec-steps-held", type=int, default=None, metavar="K",
                    help="actions executed per chunk while a gripper holds something (its measured closure trails the "
                         "command: proprioception only); --exec-steps then applies while both grippers are free")
+    g.add_argument("--held-switch", default="plan", choices=["plan", "tick"],
+                   help="with --exec-steps-held, when the grip sets the budget: plan = each chunk's, when it is "
+                        "planned (a grasp closing mid-chunk does not cut it short; default); tick = at every tick")
     g.add_argument("--touch", nargs="+", default=None, choices=["with", "zeros", "dropout"],
                    help="touch conditions at inference (default: all three)")
     g.add_argument("--eval-seed", type=int, default=None, metavar="S",
@@ -409,7 +412,7 @@ def eval_config(args):
     return EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
                       exec_steps=args.exec_steps, seed=1000 + args.seed if args.eval_seed is None else args.eval_seed,
                       demo_seed=args.on_demos, temporal_ensemble=args.temporal_ensemble,
-                      exec_steps_held=args.exec_steps_held)
+                      exec_steps_held=args.exec_steps_held, held_switch=args.held_switch)
 
 
 def stage_eval(args, models: list[str] | None = None) -> list[dict]:
