@@ -3,6 +3,8 @@ both grippers are free, `exec_steps_held` while one holds (its measured closure 
 when a chunk is planned (`held_switch="plan"`) or at every tick ("tick"), on a toy env whose state is the last
 action executed."""
 import dataclasses
+import os
+import sys
 from types import SimpleNamespace
 
 import jax
@@ -16,9 +18,10 @@ from train import policy
 from train.evaluate import EvalConfig, holding, make_rollout
 from train.normalization import NormStats
 
-TINY = config.get("sim_small", variant="Ex0", slow_layers=1, expert_layers=1, chunk=4, slow_width=32, slow_heads=2, slow_kv_heads=2,
-                  slow_head_dim=16, expert_width=32, expert_heads=2, expert_kv_heads=1, expert_head_dim=16,
-                  tactile_hidden=32, time_embed_dim=16, max_text_tokens=8)
+sys.path.insert(0, os.path.dirname(__file__))
+from tiny import TINY as TINY_OVERRIDES  # noqa: E402
+
+TINY = config.get("sim_small", variant="Ex0", max_text_tokens=8, **TINY_OVERRIDES)  # chunks of 4
 GRIP = np.asarray(GRIP_DIMS)
 
 

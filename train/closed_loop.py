@@ -72,9 +72,9 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                 json.dump(e["tasks"][task], f)
     bar.close()
     meta = {"episodes per row": ecfg.episodes, "horizon": ecfg.horizon or "task default",
-            "exec_steps": ecfg.exec_steps, "exec_steps_held": ecfg.exec_steps_held,
-            "held_switch": ecfg.held_switch,
-            "temporal_ensemble": ecfg.temporal_ensemble, "slow_ratio (gate active, dual-stream variants)": ecfg.slow_ratio,
+            "exec_steps": ecfg.exec_steps, "exec_steps_held": ecfg.exec_steps_held, "held_switch": ecfg.held_switch,
+            "temporal_ensemble": ecfg.temporal_ensemble,
+            "slow_ratio (gate active, dual-stream variants)": ecfg.slow_ratio,
             "dropout_p": ecfg.dropout_p, "seed": ecfg.seed, "seconds (compile + run) per task/model": timings}
     js, md = write_results(out, evals, meta)
     print(markdown_table(evals))

@@ -10,9 +10,10 @@ scripted demos of the six tasks this agrees with the contact flag on 92-99% of t
 every gcd(exec_steps, exec_steps_held) control steps (4 for 16 and 4: the compute of 4 per chunk), executing that
 many actions of the chunk in hand, and re-plans at a tick where the chunk has run its budget. `held_switch` says
 when the grip is read: "plan" (default) sets each chunk's budget when it is planned, so a grasp that closes
-during a free chunk does not cut it short; "tick" reads it at every tick, so a closing grasp re-plans at once. The slow stream (cameras + instruction -> SlowCache) is
-refreshed at a tick when the gate was inactive at the previous tick (1:1) or when the cache has served
-`slow_ratio` fast calls (3:1 while the gate is active). Only dual-stream variants (Ex3, Ex5, Ex7) run
+during a free chunk does not cut it short; "tick" reads it at every tick, so a closing grasp re-plans at once.
+
+The slow stream (cameras + instruction -> SlowCache) is refreshed at a tick when the gate was inactive at the
+previous tick (1:1) or when the cache has served `slow_ratio` fast calls (3:1 while the gate is active). Only dual-stream variants (Ex3, Ex5, Ex7) run
 3:1; the others were trained 1:1 and run 1:1. Under vmap the refresh is a per-episode select, so the
 slow stream is computed every tick and the schedule decides which cache each episode reads: the
 behaviour is the paper's, the compute saving is only realised at batch 1 (serving).
@@ -111,7 +112,7 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
     horizon = ecfg.horizon or env.horizon
     budgets = (min(ecfg.exec_steps, cfg.chunk), min(ecfg.exec_steps_held or 1, cfg.chunk))  # (free, holding)
     held_schedule = ecfg.exec_steps_held is not None  # ticks of gcd(budgets) actions, a re-plan when one is used
-    n_exec = math.gcd(*budgets) if held_schedule else max(1, min(ecfg.exec_steps, cfg.chunk))
+    n_exec = math.gcd(*budgets) if held_schedule else budgets[0]
     ticks = max(1, horizon // n_exec)
     ratio = ecfg.slow_ratio if (cfg.dual_stream and cfg.uses_gate) else 1
 
