@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Closed-loop eval of one model on every task in one lent-GPU call (carry: [".whl"] and the model folder if it is
-# not tracked): one process per task in parallel, EPISODES unseen scenes each (eval seed SEED, EXEC actions per
-# chunk). MODEL (a run's pretrain folder or an exported checkpoint), TASKS, EPISODES (200), EXEC (4), SEED (1000),
+# not tracked): one process per task in parallel, EPISODES unseen scenes each (eval seed SEED; EXEC actions per
+# chunk while both grippers are free, HELD while one holds: train.main's default schedule 16 / 4; HELD=0 = EXEC always).
+# MODEL (a run's pretrain folder or an exported checkpoint), TASKS, EPISODES (200), EXEC (16), HELD (4), SEED (1000),
 # EVAL_T (per-task timeout, 120 s), RUN. $OUT gets eval_all.json (every task's table) and the logs' tails.
 # Sourced by gpu_recipe.sh after training (gpu_setup.sh already done there).
 set -uo pipefail
@@ -12,7 +13,7 @@ mkdir -p "$OUT_DIR" "$RUN"
 E0=$(date +%s)
 for t in $TASKS; do
   timeout "${EVAL_T:-120}" python -m train.main eval --run "$RUN/eval_$t" --models "$MODEL" --eval-tasks "$t" \
-    --episodes "${EPISODES:-200}" --eval-batch "${EPISODES:-200}" --exec-steps "${EXEC:-4}" --eval-seed "${SEED:-1000}" \
+    --episodes "${EPISODES:-200}" --eval-batch "${EPISODES:-200}" --exec-steps "${EXEC:-16}" --exec-steps-held "${HELD:-4}" --eval-seed "${SEED:-1000}" \
     --no-progress > "$RUN/eval_$t.log" 2>&1 &
 done
 wait; echo "eval: $(( $(date +%s) - E0 )) s" | tee -a "$OUT_DIR/timings.txt"

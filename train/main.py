@@ -28,6 +28,9 @@ SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 # Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
 DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 8, "eval_tasks": ["stamp", "pick_place"],
             "episodes": 32, "eval_batch": 32}
+# The closed loop's chunk schedule: 16 actions per chunk while both grippers are free, 4 while one holds (the plan
+# switch; docs/results.md, "A grip-aware chunk schedule"). `--exec-steps-held` defaults to it when `--exec-steps` is larger.
+DEFAULT_HELD = 4
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -105,14 +108,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--episodes", type=int, default=DEFAULTS["episodes"], help="closed-loop episodes per task and touch mode")
     g.add_argument("--eval-batch", type=int, default=DEFAULTS["eval_batch"], help="episodes per jitted rollout (vmap width)")
     g.add_argument("--horizon", type=int, default=0, help="control steps per episode (0 = the task's horizon)")
-    g.add_argument("--exec-steps", type=int, default=4,
-                   help="actions executed from each fresh chunk (default 4, as the recipe was measured; 1 = re-plan every step)")
+    g.add_argument("--exec-steps", type=int, default=16,
+                   help="actions executed from each fresh chunk while both grippers are free (default 16; 1 = re-plan "
+                        "every step; docs/results.md measures 1, 4, 8, 12, 16)")
     g.add_argument("--temporal-ensemble", type=float, default=None, metavar="K",
                    help="ACT's temporal ensembling (train/temporal_ensemble.py): re-plan every step and execute the "
                         "mean of all chunks' predictions, weights exp(-K * i) from the oldest; needs --exec-steps 1")
     g.add_argument("--exec-steps-held", type=int, default=None, metavar="K",
                    help="actions executed per chunk while a gripper holds something (its measured closure trails the "
-                        "command: proprioception only); --exec-steps then applies while both grippers are free")
+                        "command: proprioception only); default 4 when --exec-steps is larger, so the default run "
+                        "executes 16 free / 4 held; 0 = off (every chunk executes --exec-steps)")
     g.add_argument("--held-switch", default="plan", choices=["plan", "tick"],
                    help="with --exec-steps-held, when the grip sets the budget: plan = each chunk's, when it is "
                         "planned (a grasp closing mid-chunk does not cut it short; default); tick = at every tick")
@@ -132,6 +137,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     return validate(p.parse_args(argv), p)
 
 
+def held_budget(exec_steps: int, exec_steps_held: int | None, temporal_ensemble: float | None) -> int | None:
+    """The grip-aware schedule's held budget from the flags (None = the fixed schedule): `--exec-steps-held K` as given,
+    0 = off, unset = DEFAULT_HELD when `--exec-steps` is larger (docs/results.md: 16 free / 4 held lifts grasps without
+    losing contact stages), else off (a held budget of `--exec-steps` or more is the fixed schedule), as it is under
+    ACT's temporal ensembling, which re-plans every step."""
+    if exec_steps_held is None:
+        return DEFAULT_HELD if temporal_ensemble is None and exec_steps > DEFAULT_HELD else None
+    return exec_steps_held or None
+
+
 def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
     """Every argument checked before any work (demos, compiles, folders): `p.error` exits naming the flag, the value
     and what is allowed (issue 14)."""
@@ -143,7 +158,7 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
               "--aug-shift": (args.aug_shift, 0), "--episodes": (args.episodes, 1), "--eval-batch": (args.eval_batch, 1),
               "--grounding-batch": (args.grounding_batch, 1),
               "--horizon": (args.horizon, 0), "--exec-steps": (args.exec_steps, 1),
-              "--exec-steps-held": (args.exec_steps_held, 1), "--eval-seed": (args.eval_seed, 0),
+              "--exec-steps-held": (args.exec_steps_held, 0), "--eval-seed": (args.eval_seed, 0),
               "--on-demos": (args.on_demos, 0), "--video": (args.video, 0)}
     for flag, (value, low) in counts.items():
         if value is not None and value < low:
@@ -158,8 +173,9 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
             p.error(f"{flag} {value}: expected a finite number {allowed}")
     if args.temporal_ensemble is not None and args.exec_steps != 1:
         p.error(f"--temporal-ensemble re-plans every control step: pass --exec-steps 1 (got {args.exec_steps})")
-    if args.temporal_ensemble is not None and args.exec_steps_held is not None:
+    if args.temporal_ensemble is not None and args.exec_steps_held:
         p.error("--temporal-ensemble and --exec-steps-held are two chunk schedules: pass one")
+    args.exec_steps_held = held_budget(args.exec_steps, args.exec_steps_held, args.temporal_ensemble)
     configs = sorted(policy.model_config_lib.CONFIGS)
     if args.config not in configs:
         p.error(f"--config {args.config!r}: expected one of {', '.join(configs)}")

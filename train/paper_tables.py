@@ -161,15 +161,20 @@ def _ablation_row(name: str) -> Row:
     fmt = "" if v.tactile_mode == "none" else f", {v.tactile_format}"
     dual = ", reaction dual-stream" if v.dual_stream else ""
     return Row(name, f"{name}: {what}{dual}{fmt}", _finetune(name), VANILLA if v.tactile_mode == "none" else Condition(),
-               name, headline=name in ("Ex0", "Ex3"))
+               name, headline=name in TABLE3_HEADLINE)
 
+
+# Table 3's rows trained with every seed: the paper's Ex3 - Ex0, and our Ex5+state - Ex4 (the gate over direct
+# incorporation, marker2d, once the query switch is left out: its largest gain on one seed, docs/paper.md).
+TABLE3_HEADLINE = ("Ex0", "Ex3", "Ex4", "Ex3+state", "Ex5+state")
 
 TABLE3 = Table(
     name="table3", title="Table 3: ablation (components x tactile format), overall success", tasks=CONTACT_TASKS,
     columns="overall",
     rows=tuple(_ablation_row(v) for v in VARIANTS) + tuple(  # the gated rows without the query switch
         Row(f"{v}+state", f"{v}: gate + adaptive cross-attention, {VARIANTS[v].tactile_format}, state token kept in "
-            "contact (beyond the paper)", _keep_state(v), Condition()) for v in ("Ex3", "Ex5", "Ex7")),
+            "contact (beyond the paper)", _keep_state(v), Condition(), headline=f"{v}+state" in TABLE3_HEADLINE)
+        for v in ("Ex3", "Ex5", "Ex7")),
     comparisons=(("Ex1", "Ex0"), ("Ex2", "Ex0"), ("Ex3", "Ex2"), ("Ex3", "Ex0"), ("Ex5", "Ex4"), ("Ex7", "Ex6"),
                  ("Ex3", "Ex5"), ("Ex5", "Ex7"), ("Ex3+state", "Ex0"), ("Ex5+state", "Ex4"), ("Ex7+state", "Ex6"),
                  ("Ex5+state", "Ex5"), ("Ex7+state", "Ex7")),
