@@ -47,7 +47,7 @@ def test_tiny_run_writes_its_table(tmp_path, capsys):
             assert s["episodes"] == 3 and 0 <= lo <= s["rate"] <= hi <= 1
         assert 0 <= summary["gate_on"] <= 1 and summary["slow_calls"] > 0
     md = open(os.path.join(run, "eval", "eval.md")).read()
-    assert "| finetune_Ex3 (Ex3) | zeros |" in md and "grasp ->" in md
+    assert "| finetune_Ex3 (Ex3+state) | zeros |" in md and "grasp ->" in md  # the recipe's contact query
     assert "### pick_place" in capsys.readouterr().out
     # fine-tune init: pretrained weights copied, new tactile/gate params fresh, frozen slow stream unchanged,
     # the action expert trained on from the pretrained values, the pretrained normalization stats reused

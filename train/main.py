@@ -66,6 +66,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--lr", type=float, default=None)
     g.add_argument("--variant", nargs="+", default=["Ex3"],
                    help="fine-tune variant(s) of the paper's Table 3: Ex0 (vanilla) .. Ex7 (default: Ex3)")
+    g.add_argument("--contact-query", default="tactile+state", choices=["tactile+state", "tactile"],
+                   help="the gated variants' action query in contact: tactile+state = the tactile token plus the state "
+                        "token (the recipe, default: keeps proprioception in contact; docs/paper.md, the +state rows); "
+                        "tactile = the paper's switch, the tactile token replaces the state token (train.paper's rows)")
     g.add_argument("--format", default=None, choices=TACTILE_FORMATS,
                    help="tactile format; picks the variant with the same components and this format (Ex3 -> Ex5/Ex7)")
     g.add_argument("--finetune-tasks", nargs="+", default=None, help="fine-tune on these tasks (default: --tasks)")
@@ -391,11 +395,13 @@ def max_seconds(args) -> float | None:
 
 def finetune_config(args, init_cfg, variant: str):
     """The fine-tune variant's config: the init checkpoint's architecture (every field but the variant, so the
-    pretrained leaves fit: stem, proprio, sizes) with the privileged probe off, then the --set overrides."""
+    pretrained leaves fit: stem, proprio, sizes) with the privileged probe off and the --contact-query, then the
+    --set overrides."""
     import dataclasses
     from train import policy
     return with_set(args, lambda: dataclasses.replace(init_cfg, variant=policy.resolve_variant(variant, args.format),
-                                                      aux_privileged=0.0))
+                                                      aux_privileged=0.0,
+                                                      keep_state_in_contact=args.contact_query == "tactile+state"))
 
 
 def stage_finetune(args, mesh) -> list[str]:
@@ -414,7 +420,9 @@ def stage_finetune(args, mesh) -> list[str]:
         out = os.path.join(args.run, f"finetune_{cfg.variant}")
         tcfg = _tcfg(args, "finetune", args.steps if args.stage == "finetune" else args.finetune_steps)
         print(f"[finetune] {cfg.name} {cfg.variant} ({cfg.tactile_mode}, {cfg.tactile_format}, "
-              f"{'dual-stream' if cfg.dual_stream else '1:1'}) from {init.meta.get('step')} pretrain steps, "
+              f"{'dual-stream' if cfg.dual_stream else '1:1'}"
+              f"{', contact query ' + ('tactile + state' if cfg.keep_state_in_contact else 'tactile') if cfg.tactile_mode == 'gated' else ''}"
+              f") from {init.meta.get('step')} pretrain steps, "
               f"{tcfg.steps} steps x {tcfg.batch_size}, slow stream {'frozen' if tcfg.freeze_slow else 'trained'} -> {out}")
         train_stage(out, cfg, tcfg, dataset, mesh, init_from=init, progress=not args.no_progress,
                     desc=f"finetune {cfg.variant}", max_seconds=max_seconds(args), compute=compute_of(args))
