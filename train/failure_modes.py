@@ -110,17 +110,19 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
 
 
 def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,
-                  exec_steps: int = 4, reach_m: float = 0.02) -> dict:
+                  exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = 4) -> dict:
     """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
-    `train.main eval`, `train.evaluate.task_salt`), touch as sensed."""
+    `train.main eval`, `train.evaluate.task_salt`), touch as sensed; the chunk schedule is `train.main eval`'s
+    (`exec_steps` while both grippers are free, `exec_steps_held` while one holds; None = always `exec_steps`)."""
     import envs_mjx
     from train.evaluate import EvalConfig, make_rollout, run_episodes, task_salt
     from train.trainer import load_policy
 
     lp = load_policy(model)
-    ecfg = EvalConfig(episodes=episodes, batch=min(batch, episodes), exec_steps=exec_steps, seed=seed)
+    ecfg = EvalConfig(episodes=episodes, batch=min(batch, episodes), exec_steps=exec_steps, seed=seed,
+                      exec_steps_held=exec_steps_held)
     out = {"model": model, "step": lp.meta["step"], "sha256": lp.meta["sha256"], "eval_seed": seed,
-           "exec_steps": exec_steps, "tasks": {}}
+           "exec_steps": exec_steps, "exec_steps_held": exec_steps_held, "tasks": {}}
     for task in tasks:
         env = envs_mjx.make(task, image_size=lp.cfg.image_size)
         rollout = make_rollout(env, lp.cfg, ecfg, lp.stats, compute=lp.compute, probe=make_probe(env, task))
@@ -139,16 +141,20 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--batch", type=int, default=100)
     p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
-    p.add_argument("--exec-steps", type=int, default=4)
+    p.add_argument("--exec-steps", type=int, default=16, help="as train.main eval's (default 16)")
+    p.add_argument("--exec-steps-held", type=int, default=None,
+                   help="as train.main eval's: default 4 when --exec-steps is larger, 0 = off")
     p.add_argument("--reach-mm", type=float, default=20.0)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     unknown = [t for t in a.tasks if t not in CANDIDATES]
     if unknown:
         p.error(f"--tasks {unknown}: no candidate objects defined; known: {sorted(CANDIDATES)}")
-    if a.episodes < 1 or a.batch < 1 or a.reach_mm <= 0:
-        p.error("--episodes and --batch must be >= 1 and --reach-mm > 0")
-    out = failure_modes(a.model, a.tasks, a.episodes, a.batch, a.seed, a.exec_steps, a.reach_mm / 1e3)
+    if a.episodes < 1 or a.batch < 1 or a.reach_mm <= 0 or a.exec_steps < 1 or (a.exec_steps_held or 0) < 0:
+        p.error("--episodes, --batch and --exec-steps must be >= 1, --exec-steps-held >= 0 and --reach-mm > 0")
+    from train.main import held_budget
+    out = failure_modes(a.model, a.tasks, a.episodes, a.batch, a.seed, a.exec_steps, a.reach_mm / 1e3,
+                        held_budget(a.exec_steps, a.exec_steps_held, None))
     if a.json:
         os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
         with open(a.json, "w") as f:
