@@ -8,7 +8,7 @@ import pytest
 
 from train import main as cli
 from train import paper, policy
-from train.closed_loop import variant_name
+from train.policy import variant_name
 from train.paper_tables import EX3_KEEP_STATE, Model
 
 

@@ -78,8 +78,8 @@ def _faked_closed_loop(monkeypatch, calls: list):
     import types
 
     import train.closed_loop as closed_loop
-    lp = types.SimpleNamespace(cfg=types.SimpleNamespace(variant="Ex0", name="sim_small", image_size=32, tactile_mode="none",
-                                                             keep_state_in_contact=False),
+    lp = types.SimpleNamespace(cfg=types.SimpleNamespace(variant="Ex0", name="sim_small", image_size=32,
+                                                         tactile_mode="none", keep_state_in_contact=False),
                                meta={"step": 1, "sha256": "0"}, stats=None, params=None, compute=None)
     monkeypatch.setattr(closed_loop, "load_policy", lambda path: lp)
     monkeypatch.setattr(closed_loop, "touch_modes", lambda cfg, ecfg: {"none": None})

@@ -10,6 +10,7 @@ import time
 import envs_mjx
 from tqdm import tqdm
 
+from train import policy
 from train.evaluate import EvalConfig, evaluate_task, make_rollout, task_salt, touch_modes
 from train.report import markdown_table, write_results
 from train.trainer import load_policy
@@ -21,15 +22,8 @@ def with_compute(lp, overrides=()):
     if not overrides:
         return lp
     from atvla_jax.serving_params import serving_params
-    from train import policy
     compute = policy.with_overrides(lp.compute, overrides)
     return dataclasses.replace(lp, compute=compute, params=serving_params(lp.params, compute))
-
-
-def variant_name(cfg) -> str:
-    """The variant as the tables name it: "Ex3", or "Ex3+state" for a gated one whose contact query keeps the state
-    token (train.main's --contact-query tactile+state)."""
-    return cfg.variant + ("+state" if cfg.tactile_mode == "gated" and cfg.keep_state_in_contact else "")
 
 
 def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: str, *, touch=None,
@@ -43,7 +37,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     the backend of their third-person panel, auto | raycast | mujoco | off). The summary
     figure (success per sub-stage with CIs, per model; train/eval_figure.py) goes to `out/summary.png`."""
     policies = [(p, with_compute(load_policy(p), compute)) for p in paths]
-    evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({variant_name(lp.cfg)})", "path": p,
+    evals = [{"label": f"{os.path.basename(os.path.normpath(p))} ({policy.variant_name(lp.cfg)})", "path": p,
               "variant": lp.cfg.variant, "config": lp.cfg.name, "train_steps": lp.meta["step"],
               **({"compute": list(compute)} if compute else {}), "tasks": {}}
              for p, lp in policies]

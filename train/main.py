@@ -406,6 +406,7 @@ def finetune_config(args, init_cfg, variant: str):
 
 def stage_finetune(args, mesh) -> list[str]:
     from train.dataset import DemoDataset
+    from train.policy import variant_name
     from train.trainer import load_policy, train_stage
     init = load_policy(args.init or os.path.join(args.run, "pretrain"))
     if args.relative_actions and not init.stats.relative_actions:
@@ -419,10 +420,8 @@ def stage_finetune(args, mesh) -> list[str]:
                               privileged=cfg.reads_privileged)
         out = os.path.join(args.run, f"finetune_{cfg.variant}")
         tcfg = _tcfg(args, "finetune", args.steps if args.stage == "finetune" else args.finetune_steps)
-        print(f"[finetune] {cfg.name} {cfg.variant} ({cfg.tactile_mode}, {cfg.tactile_format}, "
-              f"{'dual-stream' if cfg.dual_stream else '1:1'}"
-              f"{', contact query ' + ('tactile + state' if cfg.keep_state_in_contact else 'tactile') if cfg.tactile_mode == 'gated' else ''}"
-              f") from {init.meta.get('step')} pretrain steps, "
+        print(f"[finetune] {cfg.name} {variant_name(cfg)} ({cfg.tactile_mode}, {cfg.tactile_format}, "
+              f"{'dual-stream' if cfg.dual_stream else '1:1'}) from {init.meta.get('step')} pretrain steps, "
               f"{tcfg.steps} steps x {tcfg.batch_size}, slow stream {'frozen' if tcfg.freeze_slow else 'trained'} -> {out}")
         train_stage(out, cfg, tcfg, dataset, mesh, init_from=init, progress=not args.no_progress,
                     desc=f"finetune {cfg.variant}", max_seconds=max_seconds(args), compute=compute_of(args))

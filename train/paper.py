@@ -287,7 +287,7 @@ class Runner:
             sets = ["--set", *job.model.sets] if job.model.sets else []
             self._main(["finetune", "--run", os.path.dirname(self.stage_dir(job.model, job.seed)), "--demos",
                         self.demos, "--tasks", *self.demo_tasks(), "--init", self.pretrained, "--variant",
-                        job.model.variant, "--contact-query", "tactile",  # the paper's switch; a Model's --set may not
+                        job.model.variant, "--contact-query", "tactile",  # the paper's switch (a +state Model's --set overrides)
                         "--seed", str(job.seed), "--steps", str(self.steps["finetune"]),
                         "--ckpt-every", str(max(50, self.steps["finetune"] // 10))]  # 10 checkpoints, not 120
                        + sets + self._batch(), seconds_left)

@@ -43,6 +43,12 @@ def resolve_variant(variant: str, tactile_format: str | None = None) -> str:
     raise ValueError(f"no variant combines {variant}'s components with format {tactile_format!r}; the table has {rows}")
 
 
+def variant_name(cfg) -> str:
+    """The variant as the tables name it: "Ex3", or "Ex3+state" for a gated one whose contact query keeps the state
+    token (train.main's --contact-query tactile+state)."""
+    return cfg.variant + ("+state" if cfg.tactile_mode == "gated" and cfg.keep_state_in_contact else "")
+
+
 def make_config(name: str, variant: str = "Ex3", tactile_format: str | None = None, **overrides) -> Config:
     return model_config_lib.get(name, variant=resolve_variant(variant, tactile_format), **overrides)
 
