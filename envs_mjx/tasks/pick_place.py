@@ -23,15 +23,18 @@ REST_Z = np.array([0.02, 0.02, 0.015], np.float32)  # resting height of each obj
 PLATE_HALF = 0.055
 SLOTS = np.array([[x, y] for y in (0.02, 0.17) for x in (-0.12, 0.03, 0.18)], np.float32)
 NOMINAL_GRASP_N = 10.0  # the pad load the blind twin assumes once the gripper has closed
-# Pad-cube contact impedance. With the scene's default (very stiff) pair solimp the 20 N grip
-# spreads over the four box-box contact points of each pad and each penetrates only ~20 um, so any
-# mm-scale jolt of the cube (lift, start of transport) can open one pad's contact for a physics
-# step; MJX's box-box collider reports no contact at positive distance (margin does not help), the
-# force-driven finger then lunges millimetres into the cube in one step and the cube is thrown out
-# of the grasp (in ~60% of cube episodes). MuJoCo's standard, softer impedance (~0.17 mm
-# penetration under the grip) keeps the contact closed: a compliant pad, as a tactile skin is.
-# The ball and bar (one or two contact points per pad) do not need it.
-CUBE_PAD_SOLIMP = (0.9, 0.95, 0.001)
+# Pad-object contact impedance of the cube and the bar. With the scene's default (very stiff) pair solimp the
+# 20 N grip spreads over the contact points of each pad (four box-box points on the cube, two on the bar) and
+# each penetrates only ~20 um, so any mm-scale jolt of the object (lift, start of transport) can open one pad's
+# contact for a physics step; MJX reports no contact at positive distance (margin does not help), the
+# force-driven finger then lunges millimetres into the object in one step and it is thrown out of the grasp (in
+# ~60% of cube episodes; in ~1% of the oracle's bar episodes and a quarter of a policy's, whose grasps are less
+# centred: docs/sim.md). A thrown bar spins up in free flight and can take the simulation to NaN. MuJoCo's
+# standard, softer impedance (~0.17 mm penetration under the grip) keeps the contact closed: a compliant pad,
+# as a tactile skin is. The ball (one point per pad) keeps the stiff default: the compliant pad measured no
+# better on it.
+PAD_SOLIMP = (0.9, 0.95, 0.001)
+COMPLIANT_PAD = ("cube", "bar")
 
 
 def build(s):
@@ -45,7 +48,7 @@ def build(s):
     # condim 6: rolling friction, so a released ball stops instead of rolling off the plate.
     s.add_pair(f"obj_{name}", "table", friction=(0.8, 0.8, 0.005, 0.002, 0.002), condim=6)
     s.add_pad_pairs(f"obj_{name}", arms=("right",), friction=(1.0,),
-                    solimp=CUBE_PAD_SOLIMP if name == "cube" else None)  # compliant pad on the cube
+                    solimp=PAD_SOLIMP if name in COMPLIANT_PAD else None)
   for i in range(2):
     s.add_body(f'<body name="plate{i}" pos="0 0 0"><geom name="plate{i}" type="box"'
                f' size="{PLATE_HALF} {PLATE_HALF} 0.002" pos="0 0 0.002"/></body>')
