@@ -105,6 +105,8 @@ class TaskSpec:
   contact_stage: index of the sub-stage touch decides (None for non-contact-rich tasks).
   acting_pads: [4] pad mask for the contact label (left_a, left_b, right_a, right_b).
   horizon: control steps per episode (0.04 s each).
+  physics: revision of the task's physics, bumped when a fix changes its rollouts (0 = as first built), so that
+      results measured before the fix are not paired with rollouts after it (`train.paper` keys its cells by it).
   sentences: every instruction of the task (`language.sentences`); params["instruction"] indexes it.
   build(scene): add bodies, pairs, assets to the `SceneBuilder`.
   sample(h, key) -> params: per-env episode parameters: poses, colours ("geom_rgb" [ngeom, 3]
@@ -136,6 +138,7 @@ class TaskSpec:
   contact_stage: int | None = None
   acting_pads: tuple[bool, bool, bool, bool] = (False, False, True, True)
   horizon: int = 150
+  physics: int = 0
 
 
 # ---- helpers tasks share -------------------------------------------------------------------

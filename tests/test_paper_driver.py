@@ -429,3 +429,18 @@ def test_a_training_whose_cells_are_all_done_is_not_run():
     kept = paper.without_idle_trainings(jobs, runner)
     assert [(j.model.name, j.seed) for j in kept if j.kind == "train"] == [("finetune_Ex0", 1)]
     assert [j for j in kept if j.kind != "train"] == [j for j in jobs if j.kind != "train"]
+
+
+def test_a_revised_task_physics_gives_its_cells_new_keys_and_no_other(tmp_path, monkeypatch):
+    import dataclasses
+    import envs_mjx.tasks as tasks_lib
+    runner = paper.Runner(paper.parse_args(["table2", "--run", str(tmp_path / "run"), "--finetune-steps", "5"]))
+    ex0 = Model("finetune", "Ex0")
+    cells = {t: paper.Job("eval", ex0, 0, t, Condition()) for t in ("pick_place", "stamp")}
+    assert tasks_lib.get("pick_place").physics >= 1 and tasks_lib.get("stamp").physics == 0
+    before = {t: runner.result_path(j) for t, j in cells.items()}
+    real_get = tasks_lib.get
+    monkeypatch.setattr(tasks_lib, "get", lambda name: dataclasses.replace(
+        real_get(name), physics=real_get(name).physics + (name == "pick_place")))
+    after = {t: runner.result_path(j) for t, j in cells.items()}
+    assert after["pick_place"] != before["pick_place"] and after["stamp"] == before["stamp"]

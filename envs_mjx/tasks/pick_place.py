@@ -178,4 +178,5 @@ def privileged(h, m, d, params):
 SPEC = TaskSpec(
     name="pick_place", stage_names=("grasp", "place"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, stages=stages, controller=controller,
-    privileged=privileged, contact_stage=None, acting_pads=(False, False, True, True), horizon=120)
+    privileged=privileged, contact_stage=None, acting_pads=(False, False, True, True), horizon=120,
+    physics=1)  # 1 (2026-12-21): the compliant pad on the bar (PAD_SOLIMP)
