@@ -1,7 +1,7 @@
 """train.failure_modes.classify on hand-built tracks with a known answer."""
 import numpy as np
 
-from train.failure_modes import classify
+from train.failure_modes import classify, classify_place
 
 
 def test_classify_known_tracks():
@@ -32,3 +32,24 @@ def test_classify_known_tracks():
     # with the target named as candidate 1, episode 1 reached it and episode 0 went to the other one
     out1 = classify(np.array([False, False, False, False]), pads, cands, np.ones(4, int), reach_m=0.02)
     assert out1["reached_not_held"]["count"] == 1 and out1["wrong_object"]["count"] == 2
+
+
+def test_classify_place_known_ends():
+    t, rest = 4, (0.02, 0.015)
+    cands = np.zeros((5, t, 2, 3))
+    cands[:, :, :, 2] = 0.02
+    plate = np.zeros((5, 2))
+    cands[1, -1, 0] = [0.01, 0.0, 0.02]    # episode 1: down inside the plate (half 0.05), not released
+    cands[2, -1, 0] = [0.08, 0.0, 0.02]    # episode 2: down 3 cm beyond the plate's edge
+    cands[3, -1, 0] = [0.0, 0.0, 0.10]     # episode 3: still 8 cm up
+    cands[4, -1, 0] = np.nan               # episode 4: diverged at the last step; its step before is on the plate
+    grasped = np.array([True, True, True, True, False])
+    placed = np.array([True, False, False, False, False])
+    out = classify_place(grasped, placed, cands, np.zeros(5, int), plate, plate_half=0.05, rest_z=rest)
+    assert {c: v["count"] for c, v in out.items()} == {"placed": 1, "still_up": 1, "down_off_plate": 1,
+                                                       "down_on_plate": 1}
+    np.testing.assert_allclose(out["down_off_plate"]["edge_mm_median"], 30.0)
+    np.testing.assert_allclose(out["down_off_plate"]["centre_mm_median"], 80.0)
+    assert out["down_on_plate"]["edge_mm_median"] == 0.0
+    grasped[4] = True  # the diverged one is read at its last finite step: on the plate
+    assert classify_place(grasped, placed, cands, np.zeros(5, int), plate, 0.05, rest)["down_on_plate"]["count"] == 2

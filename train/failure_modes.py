@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import tactile
+from envs_mjx.tasks import pick_place
 
 # task -> (kind, names): candidate objects the named target is one of ("body": body origins, "geom": geom centres)
 CANDIDATES = {
@@ -36,6 +37,9 @@ CANDIDATES = {
     "open_drawer": ("geom", ("handle0", "handle1")),
     "stamp": ("geom", ("stamp_handle",)),  # the pads close on the handle
 }
+# tasks with a place stage after the grasp: the named plate's centre is recorded, and the grasped episodes that
+# miss the place stage are classified too (`classify_place`)
+PLACE_TASKS = {"pick_place": {"plate_half": pick_place.PLATE_HALF, "rest_z": tuple(pick_place.REST_Z.tolist())}}
 RIGHT_PADS = (2, 3)  # indices into `Handles.pad_geoms` (left a, left b, right a, right b)
 
 
@@ -55,6 +59,8 @@ def make_probe(env, task: str):
         cands = (d.xpos if kind == "body" else d.geom_xpos)[ids]
         target = state.params["target"] if len(names) > 1 else jnp.zeros((), jnp.int32)
         out = {"pads": d.geom_xpos[pads].mean(0), "cands": cands, "target": jnp.asarray(target, jnp.int32)}
+        if task in PLACE_TASKS:
+            out["plate"] = state.params["plate_xy"][state.params["plate"]]
         if kind == "geom":
             named = ids[target][None]
             out["touch"] = jnp.max(jnp.stack([jnp.linalg.norm(tactile.pair_force(env.mx, d, pad[None], named))
@@ -109,6 +115,36 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
     return out
 
 
+def classify_place(grasped: np.ndarray, placed: np.ndarray, cands: np.ndarray, target: np.ndarray,
+                   plate: np.ndarray, plate_half: float, rest_z, lifted_m: float = 0.01) -> dict:
+    """Where the grasped episodes that miss the place stage end: the named object's last finite position against
+    the named plate.
+
+    grasped, placed [N] bool; cands [N, T, K, 3]; target [N]; plate [N, 2] (the named plate's centre); `rest_z`
+    [K] each candidate's resting centre height. Classes of `grasped & ~placed`: `still_up` (the object ends more
+    than `lifted_m` above its rest height: carried or stuck in the pads when the episode ran out),
+    `down_off_plate` (down, outside the plate's square: dropped or set down in the wrong place) and
+    `down_on_plate` (down inside it, so not released: the pads still press). Each with the median distance of
+    the object's centre from the plate's edge square (mm, 0 inside) and from its centre."""
+    grasped, placed = np.asarray(grasped, bool), np.asarray(placed, bool)
+    n = cands.shape[0]
+    rows = np.arange(n)
+    obj = cands[rows, :, target]  # [N, T, 3]
+    finite = np.isfinite(obj).all(-1)
+    last = np.where(finite.any(1), finite.shape[1] - 1 - finite[:, ::-1].argmax(1), 0)
+    end = obj[rows, last]  # [N, 3] last finite position
+    off = np.abs(end[:, :2] - plate) - plate_half  # > 0 outside along that axis
+    edge = np.linalg.norm(np.maximum(off, 0.0), axis=-1)
+    centre = np.linalg.norm(end[:, :2] - plate, axis=-1)
+    up = end[:, 2] > np.asarray(rest_z)[target] + lifted_m
+    miss = grasped & ~placed
+    classes = {"placed": grasped & placed, "still_up": miss & up, "down_off_plate": miss & ~up & (edge > 0),
+               "down_on_plate": miss & ~up & (edge == 0)}
+    med = lambda x, m: float(np.median(x[m]) * 1e3) if m.any() else None  # noqa: E731
+    return {name: {"count": int(m.sum()), "edge_mm_median": med(edge, m), "centre_mm_median": med(centre, m)}
+            for name, m in classes.items()}
+
+
 def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,
                   exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = 4) -> dict:
     """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
@@ -129,6 +165,12 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
         reached, _, rec = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
         out["tasks"][task] = classify(reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0], reach_m=reach_m,
                                       touch=rec.get("touch"))
+        if task in PLACE_TASKS:
+            out["tasks"][task]["after_grasp"] = classify_place(
+                reached[:, 0], reached[:, 1], rec["cands"], rec["target"][:, 0], rec["plate"][:, 0],
+                **PLACE_TASKS[task])
+            print(f"[failure_modes] {task} after the grasp: " + ", ".join(
+                f"{c} {v['count']}" for c, v in out["tasks"][task]["after_grasp"].items()), flush=True)
         print(f"[failure_modes] {task}: " + ", ".join(
             f"{c} {v['count']}" for c, v in out["tasks"][task].items() if isinstance(v, dict)), flush=True)
     return out
