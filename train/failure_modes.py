@@ -163,16 +163,16 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
         env = envs_mjx.make(task, image_size=lp.cfg.image_size)
         rollout = make_rollout(env, lp.cfg, ecfg, lp.stats, compute=lp.compute, probe=make_probe(env, task))
         reached, _, rec = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
-        out["tasks"][task] = classify(reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0], reach_m=reach_m,
-                                      touch=rec.get("touch"))
-        if task in PLACE_TASKS:
-            out["tasks"][task]["after_grasp"] = classify_place(
-                reached[:, 0], reached[:, 1], rec["cands"], rec["target"][:, 0], rec["plate"][:, 0],
-                **PLACE_TASKS[task])
-            print(f"[failure_modes] {task} after the grasp: " + ", ".join(
-                f"{c} {v['count']}" for c, v in out["tasks"][task]["after_grasp"].items()), flush=True)
+        row = classify(reached[:, 0], rec["pads"], rec["cands"], rec["target"][:, 0], reach_m=reach_m,
+                       touch=rec.get("touch"))
         print(f"[failure_modes] {task}: " + ", ".join(
-            f"{c} {v['count']}" for c, v in out["tasks"][task].items() if isinstance(v, dict)), flush=True)
+            f"{c} {v['count']}" for c, v in row.items() if isinstance(v, dict)), flush=True)
+        if task in PLACE_TASKS:
+            row["after_grasp"] = classify_place(reached[:, 0], reached[:, 1], rec["cands"], rec["target"][:, 0],
+                                                rec["plate"][:, 0], **PLACE_TASKS[task])
+            print(f"[failure_modes] {task} after the grasp: " + ", ".join(
+                f"{c} {v['count']}" for c, v in row["after_grasp"].items()), flush=True)
+        out["tasks"][task] = row
     return out
 
 
