@@ -3,8 +3,8 @@
 Regression for pick_place seed 7, episode 3 (a bar). With the scene's stiff pad impedance the pad-bar contact
 opened for a physics step during transport (control step ~35), the force-driven finger lunged millimetres into
 the capsule and threw the bar out at 4-5 m/s; in free flight the thin capsule spun up (explicit Euler) and the
-whole state went NaN at step 61. Every pick_place object now has the compliant pad impedance the cube had
-(`pick_place.PAD_SOLIMP`): the bar is carried. The batch is the one `envs_mjx.generate` rolls (32 envs: the
+whole state went NaN at step 61. The bar now has the compliant pad impedance the cube had
+(`pick_place.PAD_SOLIMP`, `COMPLIANT_PAD`): it is carried. The batch is the one `envs_mjx.generate` rolls (32 envs: the
 blow-up depends on float-level detail, and a batch of one did not show it).
 """
 import numpy as np
