@@ -69,6 +69,11 @@ def make_probe(env, task: str):
     return probe
 
 
+def median_mm(x: np.ndarray, mask: np.ndarray) -> float | None:
+    """The median of `x[mask]` (metres) in mm, None where the mask is empty."""
+    return float(np.median(x[mask]) * 1e3) if mask.any() else None
+
+
 def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, target: np.ndarray,
              reach_m: float = 0.02, touch: np.ndarray | None = None) -> dict:
     """Failure classes of the episodes that miss the first stage.
@@ -102,13 +107,13 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
         "reached_none": ~first_stage & ~reached_target & ~reached_other,
     }
     touched = None if touch is None else (np.nan_to_num(np.asarray(touch)) > tactile.CONTACT_THRESHOLD).any(1)
-    med = lambda x, m: float(np.median(x[m]) * 1e3) if m.any() else None  # noqa: E731
     out = {"episodes": n, "reach_m": reach_m, "non_finite": int((~finite.all((1, 2))).sum())}
     for name, mask in classes.items():
         ok = mask & np.isfinite(to_target)
         out[name] = {"count": int(mask.sum()), "share": float(mask.mean()) if n else 0.0,
-                     "closest_to_target_mm_median": med(to_target, ok), "xy_mm_median": med(xy, ok),
-                     "dz_mm_median": med(dz, ok), "dx_mm_median": med(at[:, 0], ok), "dy_mm_median": med(at[:, 1], ok),
+                     "closest_to_target_mm_median": median_mm(to_target, ok), "xy_mm_median": median_mm(xy, ok),
+                     "dz_mm_median": median_mm(dz, ok), "dx_mm_median": median_mm(at[:, 0], ok),
+                     "dy_mm_median": median_mm(at[:, 1], ok),
                      "t_closest_median": float(np.median(t_star[ok] / max(t - 1, 1))) if ok.any() else None}
         if touched is not None:
             out[name]["touched_share"] = float(touched[mask].mean()) if mask.any() else None
@@ -140,9 +145,8 @@ def classify_place(grasped: np.ndarray, placed: np.ndarray, cands: np.ndarray, t
     miss = grasped & ~placed
     classes = {"placed": grasped & placed, "still_up": miss & up, "down_off_plate": miss & ~up & (edge > 0),
                "down_on_plate": miss & ~up & (edge == 0)}
-    med = lambda x, m: float(np.median(x[m]) * 1e3) if m.any() else None  # noqa: E731
-    return {name: {"count": int(m.sum()), "edge_mm_median": med(edge, m), "centre_mm_median": med(centre, m)}
-            for name, m in classes.items()}
+    return {name: {"count": int(m.sum()), "edge_mm_median": median_mm(edge, m),
+                   "centre_mm_median": median_mm(centre, m)} for name, m in classes.items()}
 
 
 def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,

@@ -294,9 +294,10 @@ class Runner:
     def _train(self, job, seconds_left):
         if job.model.kind == "finetune":  # on the demos of every task there
             sets = ["--set", *job.model.sets] if job.model.sets else []
+            # --contact-query tactile: the paper's switch; a +state Model's --set (after it) overrides
             self._main(["finetune", "--run", os.path.dirname(self.stage_dir(job.model, job.seed)), "--demos",
                         self.demos, "--tasks", *self.demo_tasks(), "--init", self.pretrained, "--variant",
-                        job.model.variant, "--contact-query", "tactile",  # the paper's switch (a +state Model's --set overrides)
+                        job.model.variant, "--contact-query", "tactile",
                         "--seed", str(job.seed), "--steps", str(self.steps["finetune"]),
                         "--ckpt-every", str(max(50, self.steps["finetune"] // 10))]  # 10 checkpoints, not 120
                        + sets + self._batch(), seconds_left)
