@@ -52,13 +52,14 @@ def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_s
   horizon = horizon or max(s.horizon for s in specs)
   manifest = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "horizon": horizon,
               "control_dt": envs_mjx.CONTROL_DT, "image_size": image_size, "fields": {}, "tokenizer": None,
-              "shards": [], "stage_names": {}, "task_ids": {}, "instructions": {}}
+              "shards": [], "stage_names": {}, "task_ids": {}, "instructions": {}, "physics": {}}
   bar = tqdm(total=episodes * len(tasks), unit="ep", disable=not progress)
   for name in tasks:
     env = envs_mjx.make(name, image_size=image_size, horizon=horizon)
     tid = tasks_lib.task_id(name)
     manifest["stage_names"][name] = list(env.stage_names)
     manifest["task_ids"][name] = tid
+    manifest["physics"][name] = int(env.spec.physics)  # the task's physics revision the demos were rolled out in
     manifest["instructions"][name] = list(env.spec.sentences)
     manifest["tokenizer"] = env.tokenizer.to_dict()
 

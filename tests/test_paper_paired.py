@@ -95,3 +95,43 @@ def test_eval_summaries_keep_per_episode_outcomes_that_pair(tmp_path):
     (tmp_path / "old.json").write_text(json.dumps(old))
     with pytest.raises(ValueError, match="per-episode"):
         eval_outcomes(str(tmp_path / "old.json"))
+
+
+def test_evals_under_different_physics_revisions_are_not_paired_unless_asked(tmp_path, capsys):
+    import json
+
+    from train.evaluate import summarize
+    from train.paired import main, physics_mismatch
+
+    summ = summarize(np.array([[1, 1], [1, 0], [0, 1]]), ["grasp", "place"], {})
+    paths = {}
+    for name, rev in (("r0", 0), ("r1", 1), ("old", None)):  # None: an eval from before the revision was recorded
+        s = {**summ, **({} if rev is None else {"physics": rev})}
+        paths[name] = tmp_path / f"{name}.json"
+        paths[name].write_text(json.dumps({"evals": [{"tasks": {"pick_place": {"none": s}, "stamp": {"none": summ}}}]}))
+    assert physics_mismatch({"pick_place": 0, "stamp": None}, {"pick_place": 1, "stamp": 0}) == {"pick_place": (0, 1)}
+    with pytest.raises(SystemExit, match=r"pick_place \(revision 1 in A, 0 in B\)"):
+        main([str(paths["r1"]), str(paths["r0"])])
+    assert main([str(paths["r1"]), str(paths["r0"]), "--across-physics", "--json", str(tmp_path / "d.json")]) == 0
+    assert "across its physics revisions 1 (A) and 0 (B)" in capsys.readouterr().out
+    assert json.loads((tmp_path / "d.json").read_text())["across_physics"] == {"pick_place": [1, 0]}
+    assert main([str(paths["r1"]), str(paths["old"])]) == 0  # an unrecorded revision is not known to differ
+    assert main([str(paths["r1"]), str(paths["r1"])]) == 0
+
+
+def test_an_eval_summary_records_its_task_physics_revision():
+    import envs_mjx.tasks as tasks_lib
+    from train.evaluate import evaluate_task
+
+    class Env:  # what evaluate_task reads of an env
+        stage_names = ("grasp", "place")
+        spec = tasks_lib.get("pick_place")
+
+    def rollout(params, keys, resets, keep):
+        n = keys.shape[0]
+        return np.ones((n, 2), bool), {"contact": np.zeros(n)}
+
+    from train.evaluate import EvalConfig
+    out = evaluate_task(rollout, None, Env(), 0, EvalConfig(episodes=3, batch=3), {"none": 0.0})
+    assert out["none"]["physics"] == tasks_lib.get("pick_place").physics == 1
+    assert out["none"]["stages_reached"] == [2, 2, 2]

@@ -57,7 +57,8 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
                 print(f"[eval] videos: {', '.join(files)}")
             # finished (model, task) parts are kept, so a run cut off by a time limit resumes
             tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, index,
-                              dataclasses.asdict(ecfg), modes] + ([sorted(compute)] if compute else []), sort_keys=True)
+                              dataclasses.asdict(ecfg), modes] + ([sorted(compute)] if compute else [])
+                             + ([{"physics": env.spec.physics}] if env.spec.physics else []), sort_keys=True)
             part = os.path.join(out, "parts", hashlib.sha256(tag.encode()).hexdigest()[:16] + ".json")
             if os.path.exists(part):
                 e["tasks"][task] = json.load(open(part))

@@ -29,7 +29,7 @@ def merge(roots, out: str) -> str:
             raise ValueError(f"demo folders {list(roots)} differ in {key}: {sorted(values)} (generate them with the "
                              "same --horizon, --image-size and --seed)")
     merged = {**manifests[0], "tasks": [], "shards": [], "stage_names": {}, "task_ids": {}, "instructions": {},
-              "fields": {}, "merged_from": [os.path.abspath(r) for r in roots]}
+              "physics": {}, "fields": {}, "merged_from": [os.path.abspath(r) for r in roots]}
     os.makedirs(out, exist_ok=True)
     for r, m in zip(roots, manifests):
         dup = set(m["tasks"]) & set(merged["tasks"])
@@ -38,6 +38,7 @@ def merge(roots, out: str) -> str:
         merged["tasks"] += m["tasks"]
         for k in ("stage_names", "task_ids", "instructions", "fields"):
             merged[k].update(m[k])
+        merged["physics"].update(m.get("physics", {}))  # absent in folders made before it was recorded
         rel = os.path.relpath(r, out)
         merged["shards"] += [{**s, "file": os.path.join(rel, s["file"])} for s in m["shards"]]
     with open(os.path.join(out, "manifest.json"), "w") as f:

@@ -271,9 +271,11 @@ def run_episodes(rollout, params, task_index: int, ecfg: EvalConfig, keep: float
 
 
 def evaluate_task(rollout, params, env, task_index: int, ecfg: EvalConfig, modes: dict, progress=None) -> dict:
-    """{mode: summary} over `ecfg.episodes` episodes of one task (same episodes for every mode)."""
+    """{mode: summary} over `ecfg.episodes` episodes of one task (same episodes for every mode); each summary also
+    records the task's physics revision (`TaskSpec.physics`), so that evals made before and after a physics fix are
+    not paired as if they were of the same episodes (`train.paired`)."""
     out = {}
     for mode, keep in modes.items():
         reached, diag = run_episodes(rollout, params, task_index, ecfg, keep, progress)
-        out[mode] = summarize(reached, env.stage_names, diag)
+        out[mode] = {**summarize(reached, env.stage_names, diag), "physics": int(env.spec.physics)}
     return out

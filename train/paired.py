@@ -12,7 +12,9 @@ each model, every seed on the same N episodes):
     python -m train.paired A/eval.json B/eval.json   # every task and sub-stage both evals hold, A - B, paired
 
 (two `train.main eval` outputs of the same episodes: same eval seed and episode count; each eval.json keeps its
-episodes' `stages_reached`).
+episodes' `stages_reached`). Same reset keys are the same episodes only under the same physics: a task whose physics
+was revised between the two evals (`TaskSpec.physics`, recorded in each summary since 2026-12-21) is refused, unless
+`--across-physics` says that the comparison is of the revision itself (then the revisions are printed).
 """
 from __future__ import annotations
 
@@ -91,6 +93,21 @@ def paired_difference(a, b, resamples: int = RESAMPLES, seed: int = 0) -> dict:
     return out
 
 
+def eval_physics(path: str) -> dict:
+    """{task: physics revision} of a `train.main eval` eval.json (its first model); None for a task whose summaries
+    predate the record (their revision is not known)."""
+    import json
+    with open(path) as f:
+        ev = json.load(f)["evals"][0]
+    return {task: next(iter(modes.values()), {}).get("physics") for task, modes in ev["tasks"].items()}
+
+
+def physics_mismatch(a: dict, b: dict) -> dict:
+    """{task: (revision in A, revision in B)} of the tasks both hold whose recorded physics revisions differ (a
+    task unrecorded on either side is not a mismatch: its revision is not known)."""
+    return {t: (a[t], b[t]) for t in a if t in b and None not in (a[t], b[t]) and a[t] != b[t]}
+
+
 def eval_outcomes(path: str) -> dict:
     """{(task, mode, stage name): [N] bool} of a `train.main eval` eval.json (its first model), from each summary's
     per-episode `stages_reached`."""
@@ -117,8 +134,17 @@ def main(argv=None) -> int:
     p.add_argument("a", help="eval.json of A (train.main eval)")
     p.add_argument("b", help="eval.json of B, the same episodes")
     p.add_argument("--json", default=None)
+    p.add_argument("--across-physics", action="store_true", help="pair a task's episodes across a revision of its "
+                   "physics (the comparison is of the revision itself)")
     args = p.parse_args(argv)
     try:
+        mismatch = physics_mismatch(eval_physics(args.a), eval_physics(args.b))
+        if mismatch and not args.across_physics:
+            raise ValueError("the physics of " + ", ".join(f"{t} (revision {ra} in A, {rb} in B)" for t, (ra, rb) in
+                             mismatch.items()) + " differs: the same reset keys are not the same episodes; evaluate "
+                             "both under one revision, or pass --across-physics to compare the revisions")
+        for t, (ra, rb) in mismatch.items():
+            print(f"train.paired: {t} paired across its physics revisions {ra} (A) and {rb} (B)")
         a, b = eval_outcomes(args.a), eval_outcomes(args.b)
         rows = [{"task": k[0], "mode": k[1], "stage": k[2], **paired_difference(a[k], b[k])} for k in a if k in b]
     except ValueError as e:
@@ -132,7 +158,8 @@ def main(argv=None) -> int:
               f"[{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}] {r['a_only']:6d} {r['b_only']:6d} {r['p_mcnemar']:9.3g}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"a": args.a, "b": args.b, "rows": rows}, f, indent=1)
+            json.dump({"a": args.a, "b": args.b, "rows": rows,
+                       **({"across_physics": {t: list(r) for t, r in mismatch.items()}} if mismatch else {})}, f, indent=1)
     return 0
 
 
