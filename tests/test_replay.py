@@ -84,3 +84,13 @@ def test_eval_seed_flags_reach_the_eval_config(tmp_path, monkeypatch):
     assert cli.main(base + ["--eval-seed", "11", "--compile-cache", "", "--no-progress"]) == 0
     assert seen["paths"] == ["some/ckpt"] and seen["tasks"] == [TASK]
     assert seen["ecfg"].seed == 11 and seen["ecfg"].demo_seed is None
+
+
+def test_the_demo_manifest_records_the_physics_revision_and_merge_keeps_it(demos, tmp_path):
+    import json
+
+    from train.demos import merge
+    manifest = json.load(open(os.path.join(demos, "manifest.json")))
+    assert manifest["physics"] == {TASK: tasks_lib.get(TASK).physics} and tasks_lib.get(TASK).physics >= 1
+    merged = json.load(open(os.path.join(merge([demos], str(tmp_path / "merged")), "manifest.json")))
+    assert merged["physics"] == manifest["physics"]
