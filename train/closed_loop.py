@@ -49,7 +49,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     timings = {}
     for task in tasks:
         env = envs_mjx.make(task, image_size=policies[0][1].cfg.image_size)
-        physics = tasks_lib.get(task).physics  # a revision of the task's physics makes its parts new
+        physics = tasks_lib.physics_key(task)  # a revision of the task's physics makes its parts new
         for e, (path, lp), modes in zip(evals, policies, modes_of):
             index = task_salt(task, ecfg.demo_seed)  # the task's episodes, whatever else is evaluated with it
             if video > 0:
@@ -60,7 +60,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
             # finished (model, task) parts are kept, so a run cut off by a time limit resumes
             tag = json.dumps([os.path.abspath(path), lp.meta["step"], lp.meta["sha256"], task, index,
                               dataclasses.asdict(ecfg), modes] + ([sorted(compute)] if compute else [])
-                             + ([{"physics": physics}] if physics else []), sort_keys=True)
+                             + ([physics] if physics else []), sort_keys=True)
             part = os.path.join(out, "parts", hashlib.sha256(tag.encode()).hexdigest()[:16] + ".json")
             if os.path.exists(part):
                 e["tasks"][task] = json.load(open(part))

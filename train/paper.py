@@ -179,14 +179,6 @@ def condition_tag(c: Condition) -> str:
     return f"{c.start}_{c.touch}" + (f"_noise{c.sensor_noise:g}" if c.sensor_noise else "")
 
 
-def physics_revision(task: str | None) -> dict:
-    """{"physics": N} when the task's physics has been revised (`TaskSpec.physics`), else {}: a revision gives
-    the task's cells new keys (its old cells were measured on other rollouts), and every other cell keeps its key."""
-    import envs_mjx.tasks as tasks_lib
-    n = tasks_lib.get(task).physics if task else 0
-    return {"physics": n} if n else {}
-
-
 class Runner:
     """Does the jobs for real: `train.main` stages, `train_baseline`, closed-loop episodes, the attention measure."""
 
@@ -228,13 +220,14 @@ class Runner:
 
     def result_path(self, job: Job) -> str:
         """RUN/cells/<model>_s<seed>_<task>_<condition>_<hash>.json (RUN/fig3/... for fig3); the hash covers the
-        model's recipe (`recipe`: other steps, demos or training flags make a new cell) and the evaluation
-        settings."""
+        model's recipe (`recipe`: other steps, demos or training flags make a new cell), the evaluation
+        settings and the task's physics revision (`envs_mjx.tasks.physics_key`)."""
+        import envs_mjx.tasks as tasks_lib
         settings = self.eval_settings() if job.kind == "eval" else {
             "episodes": self.args.fig3_episodes, "every": self.args.fig3_every, "eval_seed": self.args.eval_seed}
         key = {"model": job.model.name, "seed": job.seed, "task": job.task, **self.recipe(job.model), **settings,
                "condition": None if job.condition is None else dataclasses.asdict(job.condition),
-               **physics_revision(job.task)}
+               **tasks_lib.physics_key(job.task)}
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
         tag = f"_{condition_tag(job.condition)}" if job.condition else ""
         folder = "cells" if job.kind == "eval" else "fig3"

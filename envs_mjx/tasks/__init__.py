@@ -26,6 +26,14 @@ def task_id(name: str) -> int:
   return TASK_NAMES.index(name)
 
 
+def physics_key(name: str | None) -> dict:
+  """{"physics": N} when the task's physics has been revised (`TaskSpec.physics` = N > 0), else {} (and for no
+  task): what a result's cache key adds, so that a revision gives the task's results new keys (the old ones were
+  measured on other rollouts) and every other task's keys stay as they were."""
+  n = get(name).physics if name else 0
+  return {"physics": n} if n else {}
+
+
 class _CallableModule(type(importlib)):
   """Lets `envs_mjx.tasks()` list the names while `envs_mjx.tasks` is also this package."""
 
