@@ -8,6 +8,7 @@
 #   shift  --aug-shift 2                       (random shift of each camera image by up to 2 px)
 #   noema  --ema 0                             (no weight EMA: the recipe has 0.999)
 #   state  --state-noise 0.1                   (Gaussian noise on the normalized state, against the copycat shortcut)
+#   perstep --action-norm chunk_step           (action stats per chunk step and dimension, train/normalization.py)
 # DEMOS (256 per task), SCENES (8192 per task), STEPS (16000), BATCH (128), TASKS (the eval's: pick_place open_drawer
 # stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (130 s kept for the eval).
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers).
@@ -29,6 +30,7 @@ row_args() {
     shift) echo "--aug-shift 2" ;;
     noema) echo "--ema 0" ;;
     state) echo "--state-noise 0.1" ;;
+    perstep) echo "--action-norm chunk_step" ;;
     *) echo "unknown row $1" >&2; return 1 ;;
   esac
 }

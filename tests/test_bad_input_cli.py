@@ -56,6 +56,7 @@ def fails(capsys, argv, message):
     (["all", "--tasks", "stampp"], "--tasks stampp: unknown task; expected some of stamp, "),
     (["eval", "--eval-tasks", "stamp", "nope"], "--eval-tasks nope: unknown task"),
     (["all", "--devices", "64"], "--devices 64: only "),
+    (["pretrain", "--plain", "--action-norm", "chunk_step"], "--action-norm chunk_step normalizes relative chunks"),
 ])
 def test_bad_arguments_exit_at_once_naming_the_flag(capsys, tmp_path, argv, message):
     run = str(tmp_path / "run")

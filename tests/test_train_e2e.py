@@ -6,6 +6,7 @@ import os
 import sys
 
 import numpy as np
+import pytest
 
 from train import checkpoint
 from train import main as cli
@@ -63,3 +64,23 @@ def test_tiny_run_writes_its_table(tmp_path, capsys):
     assert fresh and all(k.startswith(("tactile_encoder/", "tactile_gate/")) for k in fresh)
     timings = json.load(open(os.path.join(run, "timings.json")))
     assert {"pretrain", "finetune", "eval", "all"} <= set(timings)
+
+
+def test_per_chunk_step_action_norm_travels_from_pretraining_to_fine_tuning(tmp_path):
+    """`pretrain --action-norm chunk_step` writes `[H, 14]` action stats into its checkpoint; a fine-tune from it
+    keeps them; a resume of that pretraining with the other norm is refused, and so is a warm start across norms."""
+    demos = write_synthetic_shards(str(tmp_path / "demos"), tasks=("pick_place",), episodes=2, horizon=10,
+                                   image_size=16)
+    run = str(tmp_path / "run")
+    common = ["--run", run, "--demos", demos, "--tasks", "pick_place", "--steps", "2", "--batch", "4", "--no-progress",
+              "--compile-cache", "", "--set", *[f"{k}={v}" for k, v in TINY.items()]]
+    assert cli.main(["pretrain", "--action-norm", "chunk_step", *common]) == 0
+    pre = load_policy(os.path.join(run, "pretrain"))
+    assert pre.stats.per_step and pre.stats.action_std.shape == (pre.cfg.chunk, 14)
+    assert cli.main(["finetune", "--variant", "Ex0", *common]) == 0
+    ft = load_policy(os.path.join(run, "finetune_Ex0"))
+    np.testing.assert_array_equal(ft.stats.action_std, pre.stats.action_std)
+    with pytest.raises(ValueError, match="normalizes its actions per chunk step"):
+        cli.main(["pretrain", *common])  # the same run folder, the default per-dimension norm
+    with pytest.raises(SystemExit, match="pass --action-norm chunk_step"):
+        cli.main(["pretrain", *common, "--run", str(tmp_path / "warm"), "--init", os.path.join(run, "pretrain")])

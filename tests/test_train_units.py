@@ -220,3 +220,36 @@ def test_relative_actions_decode_to_the_demo_targets(tmp_path):
     assert back.relative_actions is True and np.array_equal(back.action_std, s.action_std)
     old = {k: v for k, v in s.to_json().items() if k != "relative_actions"}  # checkpoints from before the flag
     assert NormStats.from_json(old).relative_actions is False
+
+
+def test_per_chunk_step_action_stats_standardize_each_step_and_decode_to_the_demo_targets(tmp_path):
+    """`per_step_stats`: one action mean/std per chunk step and dimension `[H, 14]`; each step of the training
+    chunks is then zero-mean unit-std on its own (pose dims), the chunks decode back to the demo's absolute targets
+    (whole chunks and first-step prefixes), the stats survive the checkpoint JSON, and absolute actions refuse it."""
+    from train.action_space import decode
+    from train.normalization import NormStats, action_stats, compute_stats, denormalize
+    root = write_synthetic_shards(str(tmp_path / "demos"), episodes=4, horizon=16, lengths=[16, 11, 9, 16])
+    ds = DemoDataset(root, tactile_format=None, relative_chunk=6, per_step_stats=True)
+    s = ds.stats
+    assert s.per_step and s.action_mean.shape == (6, 14) and s.action_std.shape == (6, 14)
+    assert not DemoDataset(root, tactile_format=None, relative_chunk=6).stats.per_step
+    chunks = ds._relative_chunks(6)  # [frames, 6, 14]
+    z = (chunks - s.action_mean) / s.action_std
+    moving = chunks.std(0) > 1e-2  # dims with a spread (the floor keeps fixed ones from blowing up)
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(z.std(0)[moving], 1.0, atol=1e-4)
+    b = ds.sample(np.random.default_rng(3), 48, chunk=6, dual_stream=True)
+    d, L = ds.data, ds.length
+    state = denormalize(b["fast"]["state"], s.state_mean, s.state_std)
+    absolute = decode(b["actions"], state, s)
+    first = decode(b["actions"][:, :1], state, s)  # a prefix decodes with the first step's stats
+    for i in range(48):
+        e, f = b["episode"][i], b["frame"][i]
+        np.testing.assert_allclose(absolute[i], d["action"][e, np.minimum(f + np.arange(6), L[e] - 1)], atol=1e-5)
+    np.testing.assert_allclose(first[:, 0], absolute[:, 0], atol=1e-6)
+    back = NormStats.from_json(s.to_json())
+    assert back.per_step and np.array_equal(back.action_std, s.action_std)
+    with pytest.raises(ValueError, match="a chunk of 7 steps"):
+        action_stats(s, 7)
+    with pytest.raises(ValueError, match="need relative chunks"):
+        compute_stats(d["state"][0], d["action"][0], relative_actions=False, per_step=True)

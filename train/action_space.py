@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs_mjx.env import ACTION_DIM, GRIP_DIMS  # the robot's layout (the model's `proprio="grip"` reads the same)
-from train.normalization import denormalize
+from train.normalization import action_stats, denormalize
 
 POSE_MASK = np.ones(ACTION_DIM, np.float32)
 POSE_MASK[list(GRIP_DIMS)] = 0.0
@@ -32,5 +32,5 @@ def to_absolute(actions, state):
 def decode(actions, state, stats):
     """The model's normalized chunk `[..., H, 14]` -> absolute env targets, given the raw (unnormalized)
     `state [..., 14]` the fast stream read and the run's `NormStats`."""
-    chunk = denormalize(actions, stats.action_mean, stats.action_std)
+    chunk = denormalize(actions, *action_stats(stats, actions.shape[-2]))
     return to_absolute(chunk, state) if stats.relative_actions else chunk

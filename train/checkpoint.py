@@ -111,7 +111,8 @@ class _Extra(dict):
 
 
 def _check_norm_stats(stats, model_config, where: str) -> None:
-    """The normalization stats of `extra`: finite lists, matching lengths (the model's state/action dims), std > 0."""
+    """The normalization stats of `extra`: finite lists, matching lengths (the model's state/action dims; actions
+    per dimension or per chunk step), std > 0."""
     if not isinstance(stats, dict):
         raise CheckpointError(f"{where}: extra['norm_stats'] must be a JSON object, got {type(stats).__name__}")
     dims = model_config if isinstance(model_config, dict) else {}
@@ -128,9 +129,15 @@ def _check_norm_stats(stats, model_config, where: str) -> None:
                 x = np.asarray(stats[key], np.float64)
             except (TypeError, ValueError) as e:
                 raise CheckpointError(f"{where}: extra['norm_stats'][{key!r}] is not a list of numbers ({e})") from e
-            if x.ndim != 1 or (dim is not None and x.shape[0] != dim):
+            d = dim if dim is not None else "D"
+            if name == "action" and x.ndim == 2:  # per chunk step (train.normalization): [H, action_dim]
+                h = dims.get("chunk")
+                if (h is not None and x.shape[0] != h) or (dim is not None and x.shape[1] != dim):
+                    raise CheckpointError(f"{where}: extra['norm_stats'][{key!r}] has shape {list(x.shape)}, "
+                                          f"expected [{d}] or, per chunk step, [{h if h is not None else 'H'}, {d}]")
+            elif x.ndim != 1 or (dim is not None and x.shape[0] != dim):
                 raise CheckpointError(f"{where}: extra['norm_stats'][{key!r}] has shape {list(x.shape)}, expected "
-                                      f"[{dim if dim is not None else 'D'}]")
+                                      f"[{d}]")
             if not np.isfinite(x).all() or (part == "std" and not (x > 0).all()):
                 raise CheckpointError(f"{where}: extra['norm_stats'][{key!r}] = {x.tolist()}: expected finite values"
                                       + (" > 0" if part == "std" else ""))

@@ -95,11 +95,13 @@ class GraspedStart:
         return self.env.step(state, action)
 
 
-def load_contact_phase(demos: str, tasks, cfg, relative_chunk: int = 0):
-    """The `DemoDataset` of `tasks`' contact phases, with the fields model `cfg` reads."""
+def load_contact_phase(demos: str, tasks, cfg, relative_chunk: int = 0, per_step_stats: bool = False):
+    """The `DemoDataset` of `tasks`' contact phases, with the fields model `cfg` reads (`per_step_stats`: action
+    stats per chunk step, `train.normalization`)."""
     from train.dataset import DemoDataset
     return DemoDataset(demos, tasks=list(tasks), tactile_format=cfg.tactile_format if cfg.uses_touch else None,
                        relative_chunk=relative_chunk, privileged=cfg.reads_privileged, extra_fields=("stage",),
+                       per_step_stats=per_step_stats,
                        select=contact_phase(contact_stages(tasks)))
 
 
@@ -116,7 +118,8 @@ def train_baseline(out: str, variant: str, init, demos: str, tasks, tcfg, mesh, 
     from atvla_jax.baselines import rdp
     from train.trainer import LoadedPolicy, train_stage
     cfg = baseline_config(init.cfg, variant)
-    dataset = load_contact_phase(demos, tasks, cfg, cfg.chunk if init.stats.relative_actions else 0)
+    dataset = load_contact_phase(demos, tasks, cfg, cfg.chunk if init.stats.relative_actions else 0,
+                                 per_step_stats=init.stats.per_step)
     if variant == "VTLA":
         start = {"slow": init.params["slow"]}
     else:

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from train.action_space import to_relative
-from train.normalization import NormStats, compute_stats, normalize
+from train.normalization import NormStats, action_stats, compute_stats, normalize
 from train.policy import TACTILE_FORMATS
 
 UINT8_FIELDS = ("images", "vt_image")
@@ -50,9 +50,10 @@ class DemoDataset:
 
     def __init__(self, root: str, tasks=None, tactile_format: str | None = "force6d", relative_chunk: int = 0,
                  privileged: bool = False, episodes: int | None = None,
-                 extra_fields: tuple[str, ...] = (), select=None):
+                 extra_fields: tuple[str, ...] = (), select=None, per_step_stats: bool = False):
         """`relative_chunk` H > 0: `self.stats` for relative actions (`train.action_space`), over every valid
-        frame's H-step chunk; 0: absolute actions. `privileged`: also read obs["privileged"] (the simulator's
+        frame's H-step chunk (`per_step_stats`: one mean and std per chunk step and dimension, `[H, 14]`, else per
+        dimension); 0: absolute actions. `privileged`: also read obs["privileged"] (the simulator's
         object pose, a diagnostic model input; demos written before it existed lack it). `episodes`: keep only the
         first N episodes of each task (N = None: all), e.g. 16 for the "memorize" rung. `extra_fields`: more shard
         fields to hold (e.g. "stage"); `select(dataset)` -> (data, length): a cut of the episodes made before the
@@ -102,7 +103,8 @@ class DemoDataset:
         valid = np.arange(self.horizon)[None, :] < self.length[:, None]
         actions = self._relative_chunks(relative_chunk) if relative_chunk else self.data["action"][valid]
         self.stats = compute_stats(self.data["state"][valid], actions, relative_actions=bool(relative_chunk),
-                                   privileged=self.data["privileged"][valid] if privileged else None)
+                                   privileged=self.data["privileged"][valid] if privileged else None,
+                                   per_step=per_step_stats)
         # task-balanced sampling: pick a task uniformly, then one of its episodes
         tid = self.data["task_id"]
         self._episodes_by_task = [np.flatnonzero(tid == t) for t in np.unique(tid)]
@@ -164,7 +166,7 @@ class DemoDataset:
         actions = d["action"][ep[:, None], idx]
         if stats.relative_actions:
             actions = to_relative(actions, d["state"][ep, fast_t])
-        actions = normalize(actions, stats.action_mean, stats.action_std)
+        actions = normalize(actions, *action_stats(stats, chunk))
         return {
             "slow": slow,
             "fast": fast,

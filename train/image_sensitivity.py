@@ -46,7 +46,7 @@ def _cache_change(swapped, own) -> jax.Array:
 
 def _pos_mm(delta_norm: jax.Array, stats: NormStats) -> jax.Array:
     """Normalized chunk differences `[B, H, 14]` -> mean gripper-position distance in mm (per arm, then mean)."""
-    d = delta_norm[..., POS_DIMS] * jnp.asarray(stats.action_std)[POS_DIMS]  # metres (relative or absolute alike)
+    d = delta_norm[..., POS_DIMS] * jnp.asarray(stats.action_std)[..., POS_DIMS]  # metres (relative or absolute alike)
     d = d.reshape(*d.shape[:-1], 2, 3)
     return 1000.0 * jnp.mean(jnp.linalg.norm(d, axis=-1))
 

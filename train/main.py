@@ -82,6 +82,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--relative-actions", action="store_true",
                    help="pretrain on pose targets relative to the current state (train.action_space); "
                         "fine-tuning inherits the choice from its init checkpoint")
+    g.add_argument("--action-norm", default="dim", choices=["dim", "chunk_step"],
+                   help="pretrain: normalize the (relative) action chunks per dimension (dim, default) or per chunk "
+                        "step and dimension (chunk_step: the first steps of a chunk get their own, smaller std; "
+                        "train/normalization.py); fine-tuning inherits the choice from its init checkpoint")
     g.add_argument("--plain", action="store_true",
                    help="pretrain without the recipe (train/config.py RECIPE_*: privileged probe, open cross-attention "
                         "gate, standardized pixels, weight EMA, relative actions): the settings of the earlier runs")
@@ -179,6 +183,9 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
         p.error(f"--temporal-ensemble re-plans every control step: pass --exec-steps 1 (got {args.exec_steps})")
     if args.temporal_ensemble is not None and args.exec_steps_held:
         p.error("--temporal-ensemble and --exec-steps-held are two chunk schedules: pass one")
+    if args.action_norm == "chunk_step" and args.plain and not args.relative_actions:
+        p.error("--action-norm chunk_step normalizes relative chunks per step: --plain pretrains on absolute actions "
+                "unless --relative-actions")
     args.exec_steps_held = held_budget(args.exec_steps, args.exec_steps_held, args.temporal_ensemble)
     configs = sorted(policy.model_config_lib.CONFIGS)
     if args.config not in configs:
@@ -360,9 +367,10 @@ def stage_pretrain(args, mesh) -> str:
     from train.dataset import DemoDataset
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
+    per_step = args.action_norm == "chunk_step"  # validate() has refused it with absolute actions
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
                           relative_chunk=cfg.chunk if relative_actions(args) else 0,
-                          privileged=cfg.reads_privileged)
+                          privileged=cfg.reads_privileged, per_step_stats=per_step)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
     grounding = None
@@ -375,13 +383,17 @@ def stage_pretrain(args, mesh) -> str:
         print(f"[pretrain] grounding co-training: {tcfg.grounding_batch} of {grounding.num_scenes} scenes "
               f"({args.scenes}) per step", flush=True)
     print(f"[pretrain] {cfg.name} Ex0{'' if args.plain else ' (recipe)'}, "
-          f"{'relative' if relative_actions(args) else 'absolute'} actions, on "
-          f"{len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
+          f"{'relative' if relative_actions(args) else 'absolute'} actions"
+          f"{' (normalized per chunk step)' if per_step else ''}, on {len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
     init = None
     if args.stage == "pretrain" and args.init:  # warm start: every matching leaf, and the init's norm stats
         from train.trainer import load_policy
         init = load_policy(args.init)
+        if init.stats.per_step != per_step:
+            raise SystemExit(f"--init {args.init} normalizes its actions per {'chunk step' if init.stats.per_step else 'dimension'}"
+                             f" and a warm start keeps its stats: pass --action-norm "
+                             f"{'chunk_step' if init.stats.per_step else 'dim'}")
         print(f"[pretrain] warm start from {args.init} (step {init.meta.get('step')}, {init.weights} weights)")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
                 max_seconds=max_seconds(args), grounding=grounding, init_from=init, compute=compute_of(args))

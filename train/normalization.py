@@ -1,5 +1,11 @@
 """Per-dimension normalization of state and action (zero mean, unit std), stats from the training data.
 
+Actions are normalized per dimension over every chunk step (`action_mean` / `action_std` `[14]`, the default), or
+per chunk step and dimension (`[H, 14]`, `per_step=True`, for relative chunks: the k-th step of a chunk relative to
+its first state spans k times the first step's range, so one std per dimension leaves the first steps, the ones
+executed first, a few hundredths of a unit wide). The stats' shape says which; every consumer broadcasts them over
+`[..., H, 14]` chunks (`action_stats` gives the first h steps' for a shorter prefix).
+
 Works on numpy and jax arrays alike; the stats travel with checkpoints as plain JSON lists.
 """
 from __future__ import annotations
@@ -14,8 +20,8 @@ STD_FLOOR = 1e-2  # dims that never move (e.g. a fixed roll) would otherwise blo
 class NormStats(NamedTuple):
     state_mean: np.ndarray  # [14]
     state_std: np.ndarray   # [14]
-    action_mean: np.ndarray  # [14]
-    action_std: np.ndarray   # [14]
+    action_mean: np.ndarray  # [14], or [H, 14] per chunk step
+    action_std: np.ndarray   # [14], or [H, 14] per chunk step
     relative_actions: bool = False  # the action stats (and the policy's chunks) are `train.action_space` relative
     privileged_mean: np.ndarray | None = None  # [P] of obs["privileged"], for models with cfg.privileged_dim
     privileged_std: np.ndarray | None = None
@@ -25,6 +31,11 @@ class NormStats(NamedTuple):
                if k != "relative_actions" and v is not None}
         return {**out, "relative_actions": bool(self.relative_actions)}
 
+    @property
+    def per_step(self) -> bool:
+        """The action stats are per chunk step (`[H, 14]`), not per dimension (`[14]`)."""
+        return np.ndim(self.action_mean) == 2
+
     @classmethod
     def from_json(cls, d: dict) -> "NormStats":
         arrays = {k: np.asarray(d[k], np.float32) for k in cls._fields if k != "relative_actions" and k in d}
@@ -32,16 +43,21 @@ class NormStats(NamedTuple):
 
 
 def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool = False,
-                  privileged: np.ndarray | None = None) -> NormStats:
+                  privileged: np.ndarray | None = None, per_step: bool = False) -> NormStats:
     """Stats over all leading axes of `state` [..., 14] and `action` [..., 14] (valid frames only), and of
     `privileged` [..., P] when given.
 
-    With `relative_actions`, `action` holds relative chunk steps (`train.action_space.to_relative`)."""
-    def moments(x):
-        x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+    With `relative_actions`, `action` holds relative chunk steps (`train.action_space.to_relative`). With
+    `per_step`, `action` is `[frames, H, 14]` (relative chunks) and the action stats are `[H, 14]`, over frames only."""
+    def moments(x, keep=1):
+        x = np.asarray(x, np.float64).reshape(-1, *x.shape[x.ndim - keep:])
         return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
+    if per_step and not (relative_actions and np.ndim(action) == 3):
+        raise ValueError(f"per-chunk-step action stats need relative chunks [frames, H, 14] (got "
+                         f"{'relative' if relative_actions else 'absolute'} actions of shape {np.shape(action)}): "
+                         "absolute targets are one distribution at every chunk step")
     sm, ss = moments(state)
-    am, ast = moments(action)
+    am, ast = moments(action, keep=2 if per_step else 1)
     pm, ps = moments(privileged) if privileged is not None else (None, None)
     bad = [n for n, v in (("state", (sm, ss)), ("action", (am, ast)), ("privileged", (pm, ps)))
            if v[0] is not None and not (np.isfinite(v[0]).all() and np.isfinite(v[1]).all())]
@@ -49,6 +65,16 @@ def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool 
         raise ValueError(f"normalization stats of {bad} are not finite: the data holds NaN or inf")
     return NormStats(state_mean=sm, state_std=ss, action_mean=am, action_std=ast, relative_actions=relative_actions,
                      privileged_mean=pm, privileged_std=ps)
+
+
+def action_stats(stats: NormStats, steps: int):
+    """`(mean, std)` of the actions for a chunk of its first `steps` steps `[..., steps, 14]`: the per-step stats'
+    first `steps` rows, or the per-dimension ones as they are."""
+    if not stats.per_step:
+        return stats.action_mean, stats.action_std
+    if steps > len(stats.action_mean):
+        raise ValueError(f"a chunk of {steps} steps: the per-step action stats cover {len(stats.action_mean)}")
+    return stats.action_mean[:steps], stats.action_std[:steps]
 
 
 def normalize(x, mean, std):

@@ -143,6 +143,10 @@ def train_stage(out: str, cfg: policy.Config, tcfg: TrainConfig, dataset: DemoDa
             raise ValueError(f"{last} was trained on {'relative' if resumed.relative_actions else 'absolute'} actions; "
                              f"this run asks for {'relative' if stats.relative_actions else 'absolute'} ones "
                              "(use another run folder, or the same action space)")
+        if resumed.per_step != stats.per_step:
+            raise ValueError(f"{last} normalizes its actions per {'chunk step' if resumed.per_step else 'dimension'}; "
+                             f"this run asks for per {'chunk step' if stats.per_step else 'dimension'} "
+                             "(use another run folder, or the same --action-norm)")
         stats = resumed
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump({**extra, "dataset": dataset.root, "devices": mesh.size,
