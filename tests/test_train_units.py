@@ -227,7 +227,7 @@ def test_per_chunk_step_action_stats_standardize_each_step_and_decode_to_the_dem
     chunks is then zero-mean unit-std on its own (pose dims), the chunks decode back to the demo's absolute targets
     (whole chunks and first-step prefixes), the stats survive the checkpoint JSON, and absolute actions refuse it."""
     from train.action_space import decode
-    from train.normalization import NormStats, action_stats, compute_stats, denormalize
+    from train.normalization import STEP_STD_FLOOR, NormStats, action_stats, compute_stats, denormalize
     root = write_synthetic_shards(str(tmp_path / "demos"), episodes=4, horizon=16, lengths=[16, 11, 9, 16])
     ds = DemoDataset(root, tactile_format=None, relative_chunk=6, per_step_stats=True)
     s = ds.stats
@@ -235,7 +235,7 @@ def test_per_chunk_step_action_stats_standardize_each_step_and_decode_to_the_dem
     assert not DemoDataset(root, tactile_format=None, relative_chunk=6).stats.per_step
     chunks = ds._relative_chunks(6)  # [frames, 6, 14]
     z = (chunks - s.action_mean) / s.action_std
-    moving = chunks.std(0) > 1e-2  # dims with a spread (the floor keeps fixed ones from blowing up)
+    moving = chunks.std(0) > STEP_STD_FLOOR  # dims with a spread (the floor keeps fixed ones from blowing up)
     np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
     np.testing.assert_allclose(z.std(0)[moving], 1.0, atol=1e-4)
     b = ds.sample(np.random.default_rng(3), 48, chunk=6, dual_stream=True)

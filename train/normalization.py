@@ -1,9 +1,9 @@
 """Per-dimension normalization of state and action (zero mean, unit std), stats from the training data.
 
 Actions are normalized per dimension over every chunk step (`action_mean` / `action_std` `[14]`, the default), or
-per chunk step and dimension (`[H, 14]`, `per_step=True`, for relative chunks: the k-th step of a chunk relative to
-its first state spans k times the first step's range, so one std per dimension leaves the first steps, the ones
-executed first, a few hundredths of a unit wide). The stats' shape says which; every consumer broadcasts them over
+per chunk step and dimension (`[H, 14]`, `per_step=True`, for relative chunks: the later steps of a chunk relative
+to its first state spread several times wider than the first ones, so one std per dimension leaves the first steps,
+the ones executed first, a fraction of a unit wide). The stats' shape says which; every consumer broadcasts them over
 `[..., H, 14]` chunks (`action_stats` gives the first h steps' for a shorter prefix).
 
 Works on numpy and jax arrays alike; the stats travel with checkpoints as plain JSON lists.
@@ -15,6 +15,9 @@ from typing import NamedTuple
 import numpy as np
 
 STD_FLOOR = 1e-2  # dims that never move (e.g. a fixed roll) would otherwise blow up to huge values
+# Per chunk step, the first steps of a relative chunk are narrower than STD_FLOOR (the six-task demos: 4-8 mm at
+# step 0, 18-57 mm at step 15, 14-38 mm over all steps), so those stats get a floor of 1 mm / 1 mrad instead.
+STEP_STD_FLOOR = 1e-3
 
 
 class NormStats(NamedTuple):
@@ -49,15 +52,15 @@ def compute_stats(state: np.ndarray, action: np.ndarray, relative_actions: bool 
 
     With `relative_actions`, `action` holds relative chunk steps (`train.action_space.to_relative`). With
     `per_step`, `action` is `[frames, H, 14]` (relative chunks) and the action stats are `[H, 14]`, over frames only."""
-    def moments(x, keep=1):
+    def moments(x, keep=1, floor=STD_FLOOR):
         x = np.asarray(x, np.float64).reshape(-1, *x.shape[x.ndim - keep:])
-        return x.mean(0).astype(np.float32), np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
+        return x.mean(0).astype(np.float32), np.maximum(x.std(0), floor).astype(np.float32)
     if per_step and not (relative_actions and np.ndim(action) == 3):
         raise ValueError(f"per-chunk-step action stats need relative chunks [frames, H, 14] (got "
                          f"{'relative' if relative_actions else 'absolute'} actions of shape {np.shape(action)}): "
                          "absolute targets are one distribution at every chunk step")
     sm, ss = moments(state)
-    am, ast = moments(action, keep=2 if per_step else 1)
+    am, ast = moments(action, keep=2, floor=STEP_STD_FLOOR) if per_step else moments(action)
     pm, ps = moments(privileged) if privileged is not None else (None, None)
     bad = [n for n, v in (("state", (sm, ss)), ("action", (am, ast)), ("privileged", (pm, ps)))
            if v[0] is not None and not (np.isfinite(v[0]).all() and np.isfinite(v[1]).all())]
