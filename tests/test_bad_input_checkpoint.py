@@ -65,8 +65,8 @@ def test_a_checkpoint_without_a_meta_hash_still_loads_and_its_fields_are_checked
                                                               action_std=[[1.0] * 14] * h))
     assert load_policy(str(tmp_path)).stats.per_step
     edit_meta(path, lambda m: m["extra"]["norm_stats"].update(action_std=[[1.0] * 14] * (h + 1)))
-    with pytest.raises(checkpoint.CheckpointError, match=rf"\['action_std'\] has shape \[{h + 1}, 14\], expected \[14\] or, "
-                       rf"per chunk step, \[{h}, 14\]"):
+    wrong = rf"\['action_std'\] has shape \[{h + 1}, 14\], expected \[14\] or, per chunk step, \[{h}, 14\]"
+    with pytest.raises(checkpoint.CheckpointError, match=wrong):
         load_policy(str(tmp_path))
     edit_meta(path, lambda m: m["extra"]["norm_stats"].update(action_mean=[0.0] * 14, action_std=[1.0] * 14))
     edit_meta(path, lambda m: m["extra"]["norm_stats"].update(state_mean=[float("nan")] * 14))

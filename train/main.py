@@ -384,16 +384,17 @@ def stage_pretrain(args, mesh) -> str:
               f"({args.scenes}) per step", flush=True)
     print(f"[pretrain] {cfg.name} Ex0{'' if args.plain else ' (recipe)'}, "
           f"{'relative' if relative_actions(args) else 'absolute'} actions"
-          f"{' (normalized per chunk step)' if per_step else ''}, on {len(dataset.tasks)} tasks ({dataset.num_episodes} episodes), "
+          f"{' (normalized per chunk step)' if per_step else ''}, on {len(dataset.tasks)} tasks "
+          f"({dataset.num_episodes} episodes), "
           f"{tcfg.steps} steps x {tcfg.batch_size} on {mesh.size} device(s) -> {out}")
     init = None
     if args.stage == "pretrain" and args.init:  # warm start: every matching leaf, and the init's norm stats
         from train.trainer import load_policy
         init = load_policy(args.init)
         if init.stats.per_step != per_step:
-            raise SystemExit(f"--init {args.init} normalizes its actions per {'chunk step' if init.stats.per_step else 'dimension'}"
-                             f" and a warm start keeps its stats: pass --action-norm "
-                             f"{'chunk_step' if init.stats.per_step else 'dim'}")
+            per, flag = ("chunk step", "chunk_step") if init.stats.per_step else ("dimension", "dim")
+            raise SystemExit(f"--init {args.init} normalizes its actions per {per} and a warm start keeps its "
+                             f"stats: pass --action-norm {flag}")
         print(f"[pretrain] warm start from {args.init} (step {init.meta.get('step')}, {init.weights} weights)")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
                 max_seconds=max_seconds(args), grounding=grounding, init_from=init, compute=compute_of(args))
