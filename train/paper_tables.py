@@ -164,10 +164,9 @@ def _ablation_row(name: str) -> Row:
                name, headline=name in TABLE3_HEADLINE)
 
 
-# Table 3's rows trained with every seed: the paper's Ex3 - Ex0, our Ex5+state - Ex4 (the gate over direct
-# incorporation, marker2d, once the query switch is left out: its largest gain on one seed, docs/paper.md), and the
-# paper's component steps with force6d (Ex1 direct, Ex2 gate) and marker2d (Ex5).
-TABLE3_HEADLINE = ("Ex0", "Ex1", "Ex2", "Ex3", "Ex4", "Ex5", "Ex3+state", "Ex5+state")
+# Table 3's rows trained with every seed: all of them (the paper's Ex0-Ex7 and our three rows that keep the state
+# token in contact).
+TABLE3_HEADLINE = ("Ex0", "Ex1", "Ex2", "Ex3", "Ex4", "Ex5", "Ex6", "Ex7", "Ex3+state", "Ex5+state", "Ex7+state")
 
 TABLE3 = Table(
     name="table3", title="Table 3: ablation (components x tactile format), overall success", tasks=CONTACT_TASKS,
