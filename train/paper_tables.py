@@ -161,19 +161,17 @@ def _ablation_row(name: str) -> Row:
     fmt = "" if v.tactile_mode == "none" else f", {v.tactile_format}"
     dual = ", reaction dual-stream" if v.dual_stream else ""
     return Row(name, f"{name}: {what}{dual}{fmt}", _finetune(name), VANILLA if v.tactile_mode == "none" else Condition(),
-               name, headline=name in TABLE3_HEADLINE)
+               name, headline=True)
 
 
-# Table 3's rows trained with every seed: all of them (the paper's Ex0-Ex7 and our three rows that keep the state
-# token in contact).
-TABLE3_HEADLINE = ("Ex0", "Ex1", "Ex2", "Ex3", "Ex4", "Ex5", "Ex6", "Ex7", "Ex3+state", "Ex5+state", "Ex7+state")
-
+# Every row of Table 3 (the paper's Ex0-Ex7 and our three rows that keep the state token in contact) is a headline
+# row: trained with every seed of `--seeds`.
 TABLE3 = Table(
     name="table3", title="Table 3: ablation (components x tactile format), overall success", tasks=CONTACT_TASKS,
     columns="overall",
     rows=tuple(_ablation_row(v) for v in VARIANTS) + tuple(  # the gated rows without the query switch
         Row(f"{v}+state", f"{v}: gate + adaptive cross-attention, {VARIANTS[v].tactile_format}, state token kept in "
-            "contact (beyond the paper)", _keep_state(v), Condition(), headline=f"{v}+state" in TABLE3_HEADLINE)
+            "contact (beyond the paper)", _keep_state(v), Condition(), headline=True)
         for v in ("Ex3", "Ex5", "Ex7")),
     comparisons=(("Ex1", "Ex0"), ("Ex2", "Ex0"), ("Ex3", "Ex2"), ("Ex3", "Ex0"), ("Ex5", "Ex4"), ("Ex7", "Ex6"),
                  ("Ex3", "Ex5"), ("Ex5", "Ex7"), ("Ex3+state", "Ex0"), ("Ex5+state", "Ex4"), ("Ex7+state", "Ex6"),
