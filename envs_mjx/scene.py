@@ -38,6 +38,13 @@ KP_POS, KV_POS, F_POS = 2000.0, 60.0, 80.0
 KP_ROT, KV_ROT, T_ROT = 40.0, 1.5, 8.0
 KP_GRIP, KV_GRIP, F_GRIP = 1000.0, 25.0, 25.0
 
+# A compliant pad: MuJoCo's standard, softer contact impedance (~0.17 mm penetration under a 20 N grip) where the
+# scene's default pair impedance is very stiff (~20 um). Tasks give it to the pad pairs of objects whose stiff
+# contact opens under a jolt (pick_place's cube and bar) or lets a grasp slip (stamp's handle, with the elliptic
+# cone): docs/sim.md.
+COMPLIANT_PAD_SOLIMP = (0.9, 0.95, 0.001)
+FRICTION_CONES = ("pyramidal", "elliptic")
+
 WORKSPACE_LO = np.array([-0.45, -0.35, -0.02])
 WORKSPACE_HI = np.array([0.45, 0.40, 0.45])
 
@@ -95,9 +102,12 @@ class SceneBuilder:
   Tasks call `add_body` (raw MJCF for one world body subtree), `add_pair` for each collision
   they need (geom names; optional friction / solref / condim), `add_asset` and `add_equality`.
   Every geom gets the one shared material (mjx.ray needs a material) and no implicit collisions.
+  `cone` is the scene's friction cone (MuJoCo's `option/@cone`, one of FRICTION_CONES): "pyramidal" by default;
+  a task's `build` sets "elliptic" where a steady press must not creep in the grasp (stamp).
   """
 
   timestep: float = 0.004
+  cone: str = "pyramidal"
   gripper_rgb: dict = dataclasses.field(
       default_factory=lambda: {"left": (0.55, 0.55, 0.6), "right": (0.6, 0.55, 0.55)})
   bodies: list = dataclasses.field(default_factory=list)
@@ -139,6 +149,8 @@ class SceneBuilder:
         self.add_pair(f"{arm}_pad_{side}", geom, **kw)
 
   def xml(self) -> str:
+    if self.cone not in FRICTION_CONES:
+      raise ValueError(f"cone={self.cone!r}: expected one of {FRICTION_CONES}")
     act = []
     for arm in ARMS:
       for i, j in enumerate(POSE_JOINTS):
@@ -153,7 +165,7 @@ class SceneBuilder:
     return f"""
 <mujoco model="envs_mjx">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{self.timestep}" integrator="Euler" cone="pyramidal" iterations="6" ls_iterations="6"/>
+  <option timestep="{self.timestep}" integrator="Euler" cone="{self.cone}" iterations="6" ls_iterations="6"/>
   <asset>
     <material name="flat" specular="0" shininess="0"/>
     {"".join(self.assets)}

@@ -35,6 +35,13 @@ def test_whole_substeps_are_accepted():
     assert envs_mjx.EnvConfig(horizon=None).horizon is None
 
 
+def test_an_unknown_friction_cone_is_a_clear_error_and_a_known_one_reaches_the_model():
+    from envs_mjx.scene import SceneBuilder
+    with pytest.raises(ValueError, match=r"cone='elliptical': expected one of \('pyramidal', 'elliptic'\)"):
+        SceneBuilder(cone="elliptical").xml()
+    assert 'cone="elliptic"' in SceneBuilder(cone="elliptic").xml()
+
+
 @pytest.mark.parametrize("option, value, message", [
     ("noise_std", -1.0, r"SensorConfig.noise_std=-1.0: expected a finite number >= 0"),
     ("noise_std", float("nan"), r"SensorConfig.noise_std=nan"),

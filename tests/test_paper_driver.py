@@ -437,7 +437,7 @@ def test_a_revised_task_physics_gives_its_cells_new_keys_and_no_other(tmp_path, 
     runner = paper.Runner(paper.parse_args(["table2", "--run", str(tmp_path / "run"), "--finetune-steps", "5"]))
     ex0 = Model("finetune", "Ex0")
     cells = {t: paper.Job("eval", ex0, 0, t, Condition()) for t in ("pick_place", "stamp")}
-    assert tasks_lib.get("pick_place").physics >= 1 and tasks_lib.get("stamp").physics == 0
+    assert tasks_lib.get("pick_place").physics >= 1 and tasks_lib.get("stamp").physics >= 1
     before = {t: runner.result_path(j) for t, j in cells.items()}
     real_get = tasks_lib.get
     monkeypatch.setattr(tasks_lib, "get", lambda name: dataclasses.replace(

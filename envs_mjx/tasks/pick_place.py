@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_mjx import language, scripted, tactile
+from envs_mjx import language, scene, scripted, tactile
 from envs_mjx.task import Controller, TaskSpec, pad_normal, privileged_one_arm, set_free, uniform
 
 OBJECTS = ("cube", "ball", "bar")
@@ -31,9 +31,9 @@ NOMINAL_GRASP_N = 10.0  # the pad load the blind twin assumes once the gripper h
 # ~60% of cube episodes; in ~1% of the oracle's bar episodes and a quarter of a policy's, whose grasps are less
 # centred: docs/sim.md). A thrown bar spins up in free flight and can take the simulation to NaN. MuJoCo's
 # standard, softer impedance (~0.17 mm penetration under the grip) keeps the contact closed: a compliant pad,
-# as a tactile skin is. The ball (one point per pad) keeps the stiff default: the compliant pad measured no
-# better on it.
-PAD_SOLIMP = (0.9, 0.95, 0.001)
+# as a tactile skin is (`scene.COMPLIANT_PAD_SOLIMP`). The ball (one point per pad) keeps the stiff default: the
+# compliant pad measured no better on it.
+PAD_SOLIMP = scene.COMPLIANT_PAD_SOLIMP
 COMPLIANT_PAD = ("cube", "bar")
 
 

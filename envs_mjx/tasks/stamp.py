@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_mjx import language, scripted, tactile
+from envs_mjx import language, scene, scripted, tactile
 from envs_mjx.task import Controller, TaskSpec, pad_normal, privileged_one_arm, set_free, uniform
 
 F_LO, F_HI, F_MAX = 6.0, 8.0, 10.5  # N
@@ -69,8 +69,14 @@ def build(s):
     </body>""")
   for foot in FEET:
     s.add_pair(foot, "table", friction=(0.8,))
-  # condim 4: torsional friction keeps the hanging stamp from pivoting about the grasp axis.
-  s.add_pad_pairs("stamp_handle", arms=("right",), friction=(1.2, 1.2, 0.01, 0.0001, 0.0001), condim=4)
+  # condim 4: torsional friction keeps the hanging stamp from pivoting about the grasp axis. Compliant pads on the
+  # handle (as pick_place's cube and bar): the stiff box-box contact let a grasp slip out (grasp 0.70 -> 0.81 for
+  # the shipped checkpoint). Under the pyramidal cone a compliant contact creeps under the press's steady axial
+  # load (the TCP slid ~0.24 mm per control step down the handle, and the grip's catch made force spikes above
+  # F_MAX); the elliptic cone does not: the oracle's press 0.961 (stiff, pyramidal) -> 1.000. docs/sim.md.
+  s.cone = "elliptic"
+  s.add_pad_pairs("stamp_handle", arms=("right",), friction=(1.2, 1.2, 0.01, 0.0001, 0.0001), condim=4,
+                  solimp=scene.COMPLIANT_PAD_SOLIMP)
   qx, qy, qz = SQUARE_HALF
   for i in range(3):
     s.add_body(f"""
@@ -250,4 +256,5 @@ SPEC = TaskSpec(
     name="stamp", stage_names=("grasp", "stamp", "place"), sentences=SENTENCES, build=build,
     sample=sample, apply=apply, init_qpos=init_qpos, init_task_state=init_task_state, stages=stages,
     controller=controller, privileged=privileged, contact_stage=1, acting_pads=(False, False, True, True),
-    horizon=200)
+    horizon=200,
+    physics=1)  # 1 (2026-12-21): the elliptic friction cone and compliant handle pads
