@@ -1,7 +1,7 @@
 """train.failure_modes.classify on hand-built tracks with a known answer."""
 import numpy as np
 
-from train.failure_modes import classify, classify_place
+from train.failure_modes import classify, classify_place, classify_press
 
 
 def test_classify_known_tracks():
@@ -53,3 +53,36 @@ def test_classify_place_known_ends():
     assert out["down_on_plate"]["edge_mm_median"] == 0.0
     grasped[4] = True  # the diverged one is read at its last finite step: on the plate
     assert classify_place(grasped, placed, cands, np.zeros(5, int), plate, 0.05, rest)["down_on_plate"]["count"] == 2
+
+
+def test_classify_press_known_presses():
+    t, n = 12, 9
+    squares = np.zeros((n, t, 3))
+    off = np.full((n, t), 0.01)  # centred unless set
+    target = np.zeros(n, int)
+    squares[0, 2:10, 0] = 7.0            # episode 0: stamped (8 steps in the band)
+    squares[1, :, 0] = 0.0               # episode 1: never touched a pad
+    squares[2, 3:9, 2] = 7.0             # episode 2: pressed the distractor pad 2 only
+    squares[3, 2:10, 0] = 7.0
+    squares[3, 10, 0] = 12.0             # episode 3: in the band, then a spike above F_MAX
+    squares[4, 2:10, 0] = 7.0
+    off[4] = 0.05                        # episode 4: the same press 5 cm off the target's centre
+    off[4, 0] = 0.0                      # (centred only before it touched)
+    squares[5, 2:10, 0] = 4.0            # episode 5: centred, 4 N: under the band
+    squares[6, 2:7, 0] = 7.0             # episode 6: 5 steps in the band
+    squares[6, 7, 0] = 9.0
+    squares[6, 8:10, 0] = 7.0            # and 2 more after an excursion to 9 N: longest run 5
+    squares[7, 2:10, 1] = 7.0
+    target[7] = 1                        # episode 7: pad 1 named and pressed: stamped
+    squares[8, 2:10, 0] = 7.0            # episode 8: not grasped: not classified
+    grasped = np.array([True] * 8 + [False])
+    stamped = np.array([True, False, False, False, False, False, False, True, False])
+    out = classify_press(grasped, stamped, squares, target, off)
+    assert {c: v["count"] for c, v in out.items()} == {
+        "stamped": 2, "touched_none": 1, "touched_other_only": 1, "overshoot": 1, "off_centre": 1,
+        "under_band": 1, "short_dwell": 1, "other": 0}
+    assert out["short_dwell"]["band_run_median"] == 5.0 and out["stamped"]["band_run_median"] == 8.0
+    assert out["under_band"]["centred_force_max_median"] == 4.0 and out["overshoot"]["centred_force_max_median"] == 12.0
+    np.testing.assert_allclose(out["off_centre"]["off_centre_mm_median"], 50.0)
+    assert out["touched_none"]["off_centre_mm_median"] is None  # never pressed: no offset while pressing
+    assert out["other"]["centred_force_max_median"] is None

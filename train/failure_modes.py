@@ -1,5 +1,6 @@
-"""Where a policy's first (grasp) stage fails: it went to another object, reached the right one and did not
-hold it, or reached none, measured in closed loop on the eval's episodes.
+"""Where a policy's stages fail, measured in closed loop on the eval's episodes: the first (grasp) stage (it went
+to another object, reached the right one and did not hold it, or reached none), pick_place's place stage
+(`classify_place`) and stamp's press (`classify_press`).
 
 For each episode the rollout records, every control step, the midpoint of the right gripper's two pads and the
 centres of the task's candidate objects (`CANDIDATES`: pick_place's cube, ball and bar; open_drawer's two
@@ -13,6 +14,11 @@ misses the first stage is then
 (`wrong_object` needs a task with distractors: stamp has one handle.) Each class also gets the closest approach to
 the named object (min over steps of the pad-midpoint distance) and its horizontal / vertical parts: a policy that
 aims at the wrong spot and one that does not descend fail differently.
+
+For stamp the rollout also records each ink pad's force on the stamp face and how far the stamp is off the target
+pad's centre, and the grasped episodes that miss the stamp stage are classified by what the press lacked
+(`classify_press`): a contact stage that touch should decide fails differently when the stamp never reaches the
+pad, when it lands off centre, and when the force is wrong.
 
     python -m train.failure_modes --model checkpoints/vanilla_sim_small --tasks pick_place open_drawer stamp \
         --episodes 200 --json docs/data/learn/failure_modes.json
@@ -29,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import tactile
-from envs_mjx.tasks import pick_place
+from envs_mjx.tasks import pick_place, stamp
 
 # task -> (kind, names): candidate objects the named target is one of ("body": body origins, "geom": geom centres)
 CANDIDATES = {
@@ -61,6 +67,10 @@ def make_probe(env, task: str):
         out = {"pads": d.geom_xpos[pads].mean(0), "cands": cands, "target": jnp.asarray(target, jnp.int32)}
         if task in PLACE_TASKS:
             out["plate"] = state.params["plate_xy"][state.params["plate"]]
+        if task == "stamp":  # the press: every ink pad's force on the face, and the stamp's offset from the target's
+            out["squares"] = stamp.square_forces(h, env.mx, d)
+            out["square"] = jnp.asarray(state.params["target"], jnp.int32)
+            out["off_centre"] = stamp.off_centre(h, d, state.params)
         if kind == "geom":
             named = ids[target][None]
             out["touch"] = jnp.max(jnp.stack([jnp.linalg.norm(tactile.pair_force(env.mx, d, pad[None], named))
@@ -149,6 +159,62 @@ def classify_place(grasped: np.ndarray, placed: np.ndarray, cands: np.ndarray, t
                    "centre_mm_median": median_mm(centre, m)} for name, m in classes.items()}
 
 
+def _longest_run(x: np.ndarray) -> np.ndarray:
+    """[N, T] bool -> [N] the longest run of consecutive True steps."""
+    best = np.zeros(x.shape[0], int)
+    run = np.zeros(x.shape[0], int)
+    for t in range(x.shape[1]):
+        run = np.where(x[:, t], run + 1, 0)
+        best = np.maximum(best, run)
+    return best
+
+
+def classify_press(grasped: np.ndarray, stamped: np.ndarray, squares: np.ndarray, target: np.ndarray,
+                   off_centre: np.ndarray, contact_n: float = 1.0) -> dict:
+    """What stamp's press lacked in the grasped episodes that miss the stamp stage.
+
+    grasped, stamped [N] bool; squares [N, T, 3] each ink pad's force on the stamp face (N); target [N] the named
+    pad; off_centre [N, T] (m, `stamp.off_centre`). The stage asks for the target pad's force in [F_LO, F_HI] for
+    DWELL consecutive steps with the stamp centred, and the force never above F_MAX. Classes of `grasped &
+    ~stamped`, the first that applies: `touched_none` (no pad ever pressed above `contact_n`), `touched_other_only`
+    (a distractor pad, never the target), `overshoot` (the target's force went above F_MAX), `off_centre` (the
+    target pressed, never while centred), `under_band` (centred, never up to F_LO), `short_dwell` (in the band,
+    centred, for fewer than DWELL steps in a row), `other` (none of these: should stay 0). Each with the medians of
+    the largest centred target force (N), the longest in-band run (steps) and the smallest offset while the target
+    was pressed (mm)."""
+    grasped, stamped = np.asarray(grasped, bool), np.asarray(stamped, bool)
+    squares = np.nan_to_num(np.asarray(squares, float))
+    n = squares.shape[0]
+    own = squares[np.arange(n), :, target]  # [N, T] the target pad's force
+    others = np.where(np.arange(3)[None, None, :] == target[:, None, None], 0.0, squares).max(-1)
+    off = np.nan_to_num(np.asarray(off_centre, float), nan=np.inf)
+    centred = off < stamp.CENTRED
+    pressed = own > contact_n
+    centred_max = np.where(centred, own, 0.0).max(1)
+    band_run = _longest_run(centred & (own >= stamp.F_LO) & (own <= stamp.F_HI))
+    min_off = np.where(pressed, off, np.inf).min(1)
+    miss = grasped & ~stamped
+    left = miss.copy()
+    classes = {"stamped": grasped & stamped}
+    for name, cond in (("touched_none", ~pressed.any(1) & (others <= contact_n).all(1)),
+                       ("touched_other_only", ~pressed.any(1)),
+                       ("overshoot", own.max(1) > stamp.F_MAX),
+                       ("off_centre", ~(pressed & centred).any(1)),
+                       ("under_band", centred_max < stamp.F_LO),
+                       ("short_dwell", band_run < stamp.DWELL),
+                       ("other", np.ones(n, bool))):
+        classes[name] = left & cond
+        left &= ~cond
+    out = {}
+    for name, m in classes.items():
+        ok = m & np.isfinite(min_off)
+        out[name] = {"count": int(m.sum()),
+                     "centred_force_max_median": float(np.median(centred_max[m])) if m.any() else None,
+                     "band_run_median": float(np.median(band_run[m])) if m.any() else None,
+                     "off_centre_mm_median": float(np.median(min_off[ok]) * 1e3) if ok.any() else None}
+    return out
+
+
 def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,
                   exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = 4) -> dict:
     """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
@@ -174,6 +240,10 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
         if task in PLACE_TASKS:
             row["after_grasp"] = classify_place(reached[:, 0], reached[:, 1], rec["cands"], rec["target"][:, 0],
                                                 rec["plate"][:, 0], **PLACE_TASKS[task])
+        elif task == "stamp":
+            row["after_grasp"] = classify_press(reached[:, 0], reached[:, 1], rec["squares"], rec["square"][:, 0],
+                                                rec["off_centre"])
+        if "after_grasp" in row:
             print(f"[failure_modes] {task} after the grasp: " + ", ".join(
                 f"{c} {v['count']}" for c, v in row["after_grasp"].items()), flush=True)
         out["tasks"][task] = row

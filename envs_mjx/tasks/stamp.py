@@ -34,6 +34,7 @@ from envs_mjx.task import Controller, TaskSpec, pad_normal, privileged_one_arm, 
 F_LO, F_HI, F_MAX = 6.0, 8.0, 10.5  # N
 F_TARGET = 0.5 * (F_LO + F_HI)
 DWELL = 8  # control steps in the band
+CENTRED = 0.03  # m: the stamp's centre within this of the target pad's, in x and in y
 BASE_HALF = (0.03, 0.03, 0.012)
 HANDLE_HALF = (0.012, 0.012, 0.025)
 HANDLE_Z = BASE_HALF[2] + HANDLE_HALF[2]  # handle centre above the stamp's body origin
@@ -129,11 +130,20 @@ def init_task_state(h):
   return {"dwell": jnp.zeros((), jnp.int32), "peak": jnp.zeros(()), "force": jnp.zeros(())}
 
 
+def square_forces(h, m, d):
+  """[3] normal force of each ink pad on the stamp face (N)."""
+  feet = tuple(h.geom(f) for f in FEET)
+  return jnp.stack([tactile.pair_force(m, d, feet, (h.geom(f"square{i}"),))[2] for i in range(3)])
+
+
 def press_force(h, m, d, params):
   """Normal force of the target pad on the stamp face (N)."""
-  feet = tuple(h.geom(f) for f in FEET)
-  fs = jnp.stack([tactile.pair_force(m, d, feet, (h.geom(f"square{i}"),))[2] for i in range(3)])
-  return fs[params["target"]]
+  return square_forces(h, m, d)[params["target"]]
+
+
+def off_centre(h, d, params):
+  """How far the stamp is from the target pad's centre (m, the larger of |dx| and |dy|: centred below 0.03)."""
+  return jnp.max(jnp.abs(d.xpos[h.body("stamp")][:2] - params["square_xy"][params["target"]]))
 
 
 def _pads_on_stamp(h, m, d):
@@ -146,7 +156,7 @@ def stages(h, m, d, params, ts):
   held = jnp.all(_pads_on_stamp(h, m, d) > tactile.CONTACT_THRESHOLD)
   grasp = held & (p[2] > REST_Z + 0.03)
   f = press_force(h, m, d, params)
-  centred = jnp.all(jnp.abs(p[:2] - params["square_xy"][params["target"]]) < 0.03)
+  centred = off_centre(h, d, params) < CENTRED
   in_band = (f >= F_LO) & (f <= F_HI) & centred
   dwell = jnp.where(in_band, ts["dwell"] + 1, 0)
   peak = jnp.maximum(ts["peak"], f)
