@@ -121,15 +121,15 @@ def test_bad_held_budgets_are_refused():
 
 
 @pytest.mark.parametrize("argv, held", [
-    ([], 4),                                         # the default run: 16 free / 4 held
-    (["--exec-steps", "8"], 4),
-    (["--exec-steps", "4"], None),                   # a held budget of 4 would be the fixed schedule
+    ([], 1),                                         # the default run: 16 free / re-plan every step while holding
+    (["--exec-steps", "8"], 1),
+    (["--exec-steps", "4"], 1),
     (["--exec-steps", "1"], None),                   # re-plan every step stays every step
     (["--exec-steps-held", "0"], None),              # off
     (["--exec-steps", "8", "--exec-steps-held", "2"], 2),
     (["--exec-steps", "1", "--temporal-ensemble", "0.01"], None),
 ])
-def test_the_cli_default_schedule_is_16_free_4_held(argv, held):
+def test_the_cli_default_schedule_is_16_free_1_held(argv, held):
     from train import main as cli
     args = cli.parse_args(argv)  # the default stage, all: nothing on disk is asked for
     assert args.exec_steps_held == held

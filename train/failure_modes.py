@@ -216,7 +216,7 @@ def classify_press(grasped: np.ndarray, stamped: np.ndarray, squares: np.ndarray
 
 
 def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,
-                  exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = 4) -> dict:
+                  exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = 1) -> dict:
     """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
     `train.main eval`, `train.evaluate.task_salt`), touch as sensed; the chunk schedule is `train.main eval`'s
     (`exec_steps` while both grippers are free, `exec_steps_held` while one holds; None = always `exec_steps`)."""
@@ -259,7 +259,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
     p.add_argument("--exec-steps", type=int, default=16, help="as train.main eval's (default 16)")
     p.add_argument("--exec-steps-held", type=int, default=None,
-                   help="as train.main eval's: default 4 when --exec-steps is larger, 0 = off")
+                   help="as train.main eval's: default 1 when --exec-steps is larger, 0 = off")
     p.add_argument("--reach-mm", type=float, default=20.0)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)

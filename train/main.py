@@ -28,9 +28,10 @@ SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 # Defaults of the no-argument run, sized for 2 shared CPU cores in <= 20 minutes.
 DEFAULTS = {"config": "sim_small", "run": "runs/default", "demo_episodes": 8, "eval_tasks": ["stamp", "pick_place"],
             "episodes": 32, "eval_batch": 32}
-# The closed loop's chunk schedule: 16 actions per chunk while both grippers are free, 4 while one holds (the plan
-# switch; docs/results.md, "A grip-aware chunk schedule"). `--exec-steps-held` defaults to it when `--exec-steps` is larger.
-DEFAULT_HELD = 4
+# The closed loop's chunk schedule: 16 actions per chunk while both grippers are free, 1 while one holds (re-plan every
+# step in contact; the plan switch; docs/results.md, "A grip-aware chunk schedule" and "Re-planning every step while
+# holding"). `--exec-steps-held` defaults to it when `--exec-steps` is larger.
+DEFAULT_HELD = 1
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -124,8 +125,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "mean of all chunks' predictions, weights exp(-K * i) from the oldest; needs --exec-steps 1")
     g.add_argument("--exec-steps-held", type=int, default=None, metavar="K",
                    help="actions executed per chunk while a gripper holds something (its measured closure trails the "
-                        "command: proprioception only); default 4 when --exec-steps is larger, so the default run "
-                        "executes 16 free / 4 held; 0 = off (every chunk executes --exec-steps)")
+                        "command: proprioception only); default 1 when --exec-steps is larger, so the default run "
+                        "executes 16 free / re-plans every step while holding; 0 = off (every chunk executes "
+                        "--exec-steps)")
     g.add_argument("--held-switch", default="plan", choices=["plan", "tick"],
                    help="with --exec-steps-held, when the grip sets the budget: plan = each chunk's, when it is "
                         "planned (a grasp closing mid-chunk does not cut it short; default); tick = at every tick")
@@ -147,8 +149,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def held_budget(exec_steps: int, exec_steps_held: int | None, temporal_ensemble: float | None) -> int | None:
     """The grip-aware schedule's held budget from the flags (None = the fixed schedule): `--exec-steps-held K` as given,
-    0 = off, unset = DEFAULT_HELD when `--exec-steps` is larger (docs/results.md: 16 free / 4 held lifts grasps without
-    losing contact stages), else off (a held budget of `--exec-steps` or more is the fixed schedule), as it is under
+    0 = off, unset = DEFAULT_HELD when `--exec-steps` is larger (docs/results.md: 16 free lifts grasps; re-planning
+    every step while holding lifts stamp's and unzip's contact stages), else off (a held budget of `--exec-steps` or more is the fixed schedule), as it is under
     ACT's temporal ensembling, which re-plans every step."""
     if exec_steps_held is None:
         return DEFAULT_HELD if temporal_ensemble is None and exec_steps > DEFAULT_HELD else None
