@@ -142,7 +142,7 @@ def press_force(h, m, d, params):
 
 
 def off_centre(h, d, params):
-  """How far the stamp is from the target pad's centre (m, the larger of |dx| and |dy|: centred below 0.03)."""
+  """How far the stamp is from the target pad's centre (m, the larger of |dx| and |dy|: centred below CENTRED)."""
   return jnp.max(jnp.abs(d.xpos[h.body("stamp")][:2] - params["square_xy"][params["target"]]))
 
 
