@@ -27,33 +27,35 @@ GRIP = np.asarray(GRIP_DIMS)
 
 class ArmEnv:
     """The state is the last action executed; from step `hold_from` on, the grippers stop 0.5 short of their
-    command (an object between the fingers)."""
+    command (an object between the fingers). `hold_from` may be a function of the reset key (per episode)."""
 
     horizon, stage_names, n_stages = 8, ("grasp",), 1
 
-    def __init__(self, hold_from: int):
+    def __init__(self, hold_from):
         self.hold_from, self.spec = hold_from, SimpleNamespace(name="pick_place", contact_stage=None)
 
-    def _state(self, t, state):
+    def _state(self, t, hold, state):
         s = TINY.image_size
         obs = {"images": jnp.full((3, s, s, 3), 0.5), "instruction": jnp.arange(1, 9, dtype=jnp.int32),
                "state": state, "contact": jnp.zeros(()), "privileged": jnp.zeros(8)}
-        return State(data={"t": t}, obs=obs, success=jnp.zeros(1, bool), stage=jnp.zeros((), jnp.int32), params={},
-                     task_state={}, reward=jnp.zeros(()), done=jnp.zeros((), bool), info={"step": t})
+        return State(data={"t": t, "hold": hold}, obs=obs, success=jnp.zeros(1, bool),
+                     stage=jnp.zeros((), jnp.int32), params={}, task_state={}, reward=jnp.zeros(()),
+                     done=jnp.zeros((), bool), info={"step": t})
 
     def reset(self, key):
-        return self._state(jnp.zeros((), jnp.int32), jnp.zeros(14))
+        hold = self.hold_from(key) if callable(self.hold_from) else jnp.asarray(self.hold_from, jnp.int32)
+        return self._state(jnp.zeros((), jnp.int32), hold, jnp.zeros(14))
 
     def step(self, state, action):
         t = state.data["t"] + 1
-        short = jnp.where(t >= self.hold_from, 0.5, 0.0)
-        return self._state(t, action.at[GRIP].add(-short))
+        short = jnp.where(t >= state.data["hold"], 0.5, 0.0)
+        return self._state(t, state.data["hold"], action.at[GRIP].add(-short))
 
 
-def _rollout(ecfg, hold_from, cfg=TINY):
+def _rollout(ecfg, hold_from, cfg=TINY, keys=None):
     stats = NormStats(*(np.zeros(14, np.float32) if i % 2 == 0 else np.ones(14, np.float32) for i in range(4)))
     rollout = make_rollout(ArmEnv(hold_from), cfg, ecfg, stats, probe=lambda s: s.obs["state"])
-    keys = jax.random.split(jax.random.key(1), 2)
+    keys = jax.random.split(jax.random.key(1), 2) if keys is None else keys
     return rollout(policy.init_params(jax.random.key(0), cfg), keys, keys, jnp.float32(1.0))
 
 
@@ -109,6 +111,22 @@ def test_the_grip_is_read_every_gcd_of_the_budgets():
     held_arm, free_arm = np.asarray(states)[..., arm], np.asarray(free[2])[..., arm]
     np.testing.assert_array_equal(held_arm[:, :4], free_arm[:, :4])  # one chunk until the tick at step 4
     assert not np.array_equal(held_arm[:, 4], free_arm[:, 4])
+
+
+def test_an_episode_acts_the_same_alone_as_in_a_batch():
+    """The streams run at a tick where any episode of the batch re-plans (one branch for the batch): an episode
+    whose chunk is still in hand must keep it. A batch of episodes holding from steps 1, 3, 5, 7 or never runs each
+    one's actions exactly as that episode alone."""
+    holds = jnp.asarray([1, 3, 5, 7, 99], jnp.int32)
+    keys = jax.random.split(jax.random.key(2), len(holds))
+    hold_from = lambda key: holds[jnp.argmax(jnp.all(jax.random.key_data(keys) == jax.random.key_data(key), -1))]
+    ecfg = EvalConfig(episodes=5, batch=5, exec_steps=4, exec_steps_held=1, held_switch="tick")
+    _, diag, states = _rollout(ecfg, hold_from, keys=keys)
+    for i in range(len(holds)):
+        _, diag1, states1 = _rollout(ecfg, hold_from, keys=keys[i:i + 1])
+        np.testing.assert_allclose(np.asarray(states)[i], np.asarray(states1)[0], rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(diag["plans_per_step"])[i], np.asarray(diag1["plans_per_step"])[0])
+    assert len(set(np.asarray(diag["plans_per_step"]).tolist())) > 1  # the episodes did re-plan at different steps
 
 
 def test_bad_held_budgets_are_refused():

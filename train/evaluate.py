@@ -80,6 +80,7 @@ class EvalConfig:
                 raise ValueError("EvalConfig: temporal_ensemble and exec_steps_held are two chunk schedules: set one")
 
 
+BATCH_AXIS = "episodes"  # the rollout's vmap axis: the held schedule plans at a tick where any episode re-plans
 HELD_GAP = 0.1  # commanded minus measured closure (of 1 = fully closed) above which a gripper counts as holding
 
 
@@ -163,8 +164,8 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
 
         def act(carry, s):
             cache, since, gate_on, key, ens, hand = carry
-            chunk, planner, info = plan(cache, since, gate_on, key, s)
             if hand is None:
+                chunk, planner, info = plan(cache, since, gate_on, key, s)
                 if ecfg.temporal_ensemble is not None:  # n_exec == 1: the weighted mean over the chunks so far
                     action, ens = temporal_ensemble.step(ens, chunk, ecfg.temporal_ensemble)
                     chunk = action[None]
@@ -172,6 +173,13 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             old, used, old_prob, old_budget = hand
             budget = jnp.where(holding(s.obs["state"], old[jnp.maximum(used - 1, 0)]), budgets[1], budgets[0])
             replan = used >= (budget if ecfg.held_switch == "tick" else old_budget)
+            # The streams run at a tick only where some episode of the batch re-plans: a branch on the batch's any
+            # (under `vmap` a per-episode `cond` would be a select, computing both streams every tick).
+            kept = (old, (cache, since, gate_on, key),
+                    {"gate_prob": old_prob, "gate_on": gate_on, "slow_refresh": jnp.zeros((), bool),
+                     "planned": jnp.zeros((), bool)})
+            chunk, planner, info = jax.lax.cond(jax.lax.pmax(replan.astype(jnp.int32), BATCH_AXIS) > 0,
+                                                lambda: plan(cache, since, gate_on, key, s), lambda: kept)
             budget = jnp.where(replan, budget, old_budget)  # "plan": the new chunk's, read as it is planned
             planner = jax.tree.map(lambda new, cur: jnp.where(replan, new, cur), planner, (cache, since, gate_on, key))
             chunk = jnp.where(replan, chunk, old)
@@ -211,7 +219,7 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
 
     relative = stats.relative_actions
     arrays = {k: jnp.asarray(v) for k, v in stats._asdict().items() if k != "relative_actions" and v is not None}
-    rollout = jax.jit(jax.vmap(episode, in_axes=(None, None, 0, 0, None)))
+    rollout = jax.jit(jax.vmap(episode, in_axes=(None, None, 0, 0, None), axis_name=BATCH_AXIS))
     return lambda params, keys, reset_keys, keep_prob: rollout(params, arrays, keys, reset_keys, keep_prob)
 
 
