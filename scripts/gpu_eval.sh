@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Closed-loop eval of one model on every task in one lent-GPU call (carry: [".whl"] and the model folder if it is
 # not tracked): one process per task in parallel, EPISODES unseen scenes each (eval seed SEED; EXEC actions per
-# chunk while both grippers are free, HELD while one holds: train.main's default schedule 16 / 4; HELD=0 = EXEC always).
+# chunk while both grippers are free, HELD while one holds: 16 / 4, the schedule of the GPU rows so far (train.main now re-plans every step while holding, 16 / 1); HELD=0 = EXEC always).
 # MODEL (a run's pretrain folder or an exported checkpoint), TASKS, EPISODES (200), EXEC (16), HELD (4), SEED (1000),
 # EVAL_T (per-task timeout, 120 s), RUN. $OUT gets eval_all.json (every task's table) and the logs' tails.
 # Sourced by gpu_recipe.sh after training (gpu_setup.sh already done there).

@@ -10,7 +10,8 @@
 #   state  --state-noise 0.1                   (Gaussian noise on the normalized state, against the copycat shortcut)
 #   perstep --action-norm chunk_step           (action stats per chunk step and dimension, train/normalization.py)
 # DEMOS (256 per task), SCENES (8192 per task), STEPS (16000), BATCH (128), TASKS (the eval's: pick_place open_drawer
-# stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (130 s kept for the eval).
+# stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (200 s kept for the eval: four rows' evals in parallel took
+# 197 s on an H100, 2026-12-21), LOAD_T (70 s: each row's compile and loading, past its training budget: 373 s wall for 305 s).
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers).
 # $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
 # eval_<row>.json (gpu_eval.sh's eval_all.json of the row): <= 7 files.
@@ -44,7 +45,7 @@ done
 wait; stamp demos
 python -c "from train.demos import merge; merge([f'$RUN/demos_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos')"
 python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes')"
-LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-130} - 15 ))
+LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-200} - ${LOAD_T:-70} - 15 ))  # LOAD_T: compile + loading past the budget
 echo "pretrain time budget per row: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
 for r in $ROWS; do
   # shellcheck disable=SC2046
@@ -60,7 +61,7 @@ done > "$OUT_DIR/pretrain.log"
 for r in $ROWS; do  # every row's eval at once: one process per row and task
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
   ( GPU_SETUP_DONE=1 MODEL="$RUN/row_$r/pretrain" OUT="$RUN/evalout_$r" RUN="$RUN/eval_$r" TASKS="${TASKS:-pick_place open_drawer stamp}" \
-      EVAL_T="${EVAL_T:-130}" bash scripts/gpu_eval.sh > "$RUN/evalout_$r.log" 2>&1
+      EVAL_T="${EVAL_T:-200}" bash scripts/gpu_eval.sh > "$RUN/evalout_$r.log" 2>&1
     cp "$RUN/evalout_$r/eval_all.json" "$OUT_DIR/eval_$r.json" 2>/dev/null ) &
 done
 wait; stamp eval

@@ -118,9 +118,12 @@ def serving_variants(device: str, cfg):
     fused, int8 = {"fuse_expert": True}, {"expert_weights": "int8"}
     both = {**fused, **int8}
     attention = "cudnn" if device == "gpu" else "dot_product"
-    # most wanted first (a time box that cuts the study short keeps these): the reference, the two exact-or-near
-    # options together, and at 1 step (the distilled student's cost, train.distill); unrolled programs compile slowest
+    # most wanted first (a time box that cuts the study short keeps these): the reference, 1 and 2 Euler steps (the
+    # distilled students' cost, train.distill), then fused + int8 (slower than the reference at 5 steps on an H100,
+    # 2026-12-21: docs/performance.md); unrolled programs compile slowest
     return [("baseline (fori + graphs)" if graphs else "baseline (fori)", {}, graphs),
+            ("1 Euler step", {"euler_steps": 1}, graphs),
+            ("2 Euler steps", {"euler_steps": 2}, graphs),
             ("fused + int8", both, graphs),
             ("fused + int8, 1 Euler step", {**both, "euler_steps": 1}, graphs),
             ("fused + int8, 2 Euler steps", {**both, "euler_steps": 2}, graphs),
@@ -128,7 +131,6 @@ def serving_variants(device: str, cfg):
             ("int8", int8, graphs),
             (f"{attention} attention", {"expert_attention": attention}, graphs),
             (f"fused + int8 + {attention} attention", {**both, "expert_attention": attention}, graphs),
-            ("2 Euler steps", {"euler_steps": 2}, graphs),
             ("fused + int8, unrolled", {**both, "unroll_steps": True}, graphs),
             (f"{attention} attention, unrolled, no graphs", {"expert_attention": attention, "unroll_steps": True}, {})]
 
