@@ -15,7 +15,7 @@ from atvla_jax.dit_block import N_MODULATIONS, dense_ops, dit_block, init_dit_bl
 from atvla_jax.dit_block import layer_modulation as block_modulation
 from atvla_jax.layers import dense, init_dense, init_embedding, init_mlp, layer_norm, mlp, sinusoidal_embedding
 from atvla_jax.serving_params import check_form
-from atvla_jax.slow_cache import SlowCache
+from atvla_jax.slow_cache import HeadMajorCache, SlowCache
 
 
 def init_action_expert(key, cfg: Config) -> dict:
@@ -61,10 +61,15 @@ def layer_caches(cache: SlowCache, compute: Compute = COMPUTE,
     (`expert_attention`): "einsum" head-major (keys_t `[B, Hkv, Dh, T]`, values `[B, Hkv, T, Dh]`), the others
     token-major `[B, T, Hkv, Dh]` ("pallas": T padded, `kernels.attention.padded_length`).
 
-    Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache.
+    Done once per call, outside the Euler loop, so no step re-slices or re-lays-out the cache. A HeadMajorCache
+    (`compute.cache_layout="head_major"`) is already in the einsum layout: sliced, not transposed.
     """
     n = cache.keys.shape[0]
     impl = expert_attention(compute, return_weights)
+    if isinstance(cache, HeadMajorCache):
+        if impl != "einsum":
+            raise ValueError(f"a head-major SlowCache is read by the einsum attention, not {impl!r}")
+        return [(cache.keys[i], cache.values[i]) for i in range(n)]
     if impl == "pallas":  # token-major, T padded to the kernel's key blocks (masked by `key_bias`)
         from atvla_jax.kernels.attention import pad_keys, padded_length
         t = padded_length(cache.keys.shape[2])

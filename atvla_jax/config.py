@@ -29,6 +29,10 @@ EXPERT_DENSES = ("jnp", "pallas")
 # The action expert blocks' dense weights: "float" (the checkpoint's, cast to `dtype`) or "int8" (weight-only int8,
 # symmetric per output channel, `quantize`: the dot reads the int8 values, the scale multiplies its output).
 EXPERT_WEIGHTS = ("float", "int8")
+# The SlowCache's layout: "token_major" (keys and values `[L, B, T, Hkv, Dh]`, `slow_cache.SlowCache`) or
+# "head_major" (`slow_cache.HeadMajorCache`: keys `[L, B, Hkv, Dh, T]`, values `[L, B, Hkv, T, Dh]`, the layout the
+# einsum attention reads, made once by the slow stream instead of by every fast-stream call; serving).
+CACHE_LAYOUTS = ("token_major", "head_major")
 VISION_STEMS = ("linear", "conv")
 GRIP_DIMS = (6, 13)  # the grip entries of the 14-D state (per arm: x, y, z, rx, ry, rz, grip)
 PROPRIO = {"full": None, "grip": GRIP_DIMS, "none": ()}  # state dims the state encoder reads (None = all)
@@ -244,13 +248,18 @@ class Compute:
     # once per call (one op, not one per layer-step) and LayerNorm + modulation as one f32 expression (one pass of
     # statistics, one cast) feeding each matmul (`dit_block.FUSED_DENSE`)
     expert_weights: str = "float"  # the expert blocks' dense weights: one of EXPERT_WEIGHTS
+    cache_layout: str = "token_major"  # the SlowCache's layout: one of CACHE_LAYOUTS
 
     def __post_init__(self):
         _check_field_types(self)
         for name, allowed in (("dtype", DTYPES), ("expert_attention", EXPERT_ATTENTIONS),
-                              ("expert_dense", EXPERT_DENSES), ("expert_weights", EXPERT_WEIGHTS)):
+                              ("expert_dense", EXPERT_DENSES), ("expert_weights", EXPERT_WEIGHTS),
+                              ("cache_layout", CACHE_LAYOUTS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {allowed}")
+        if self.cache_layout == "head_major" and self.expert_attention != "einsum":
+            raise ValueError(f"cache_layout='head_major' is the einsum attention's layout: expert_attention="
+                             f"{self.expert_attention!r} reads the token-major cache")
         if self.expert_dense == "pallas" and (self.fuse_expert or self.expert_weights != "float"):
             raise ValueError("expert_dense='pallas' reads the float, unfused expert: fuse_expert and "
                              "expert_weights='int8' are jnp-path options")

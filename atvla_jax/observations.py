@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from atvla_jax.config import Config
+from atvla_jax.slow_cache import HeadMajorCache
 
 
 class ObservationError(ValueError):
@@ -91,14 +92,20 @@ def check_fast(obs: dict, cfg: Config, where: str = "obs", batch: int | None = N
 
 
 def check_cache(cache, cfg: Config, batch: int) -> None:
-    want = (cfg.expert_layers, batch, None, cfg.expert_kv_heads, cfg.expert_head_dim)
-    for name in ("keys", "values"):
+    """A SlowCache (`[L, B, T, Hkv, Dh]` keys and values) or a HeadMajorCache (keys `[L, B, Hkv, Dh, T]`, values
+    `[L, B, Hkv, T, Dh]`) of `batch` samples, with its mask `[B, T]`."""
+    l, hkv, dh = cfg.expert_layers, cfg.expert_kv_heads, cfg.expert_head_dim
+    head_major = isinstance(cache, HeadMajorCache)
+    wants = {"keys": ((l, batch, hkv, dh, None), f"[L={l}, B={batch}, {hkv}, {dh}, T]"),
+             "values": ((l, batch, hkv, None, dh), f"[L={l}, B={batch}, {hkv}, T, {dh}]")} if head_major else \
+        {name: ((l, batch, None, hkv, dh), f"[L={l}, B={batch}, T, {hkv}, {dh}]") for name in ("keys", "values")}
+    for name, (want, text) in wants.items():
         shape = getattr(cache, name).shape
         if len(shape) != 5 or any(w is not None and w != s for w, s in zip(want, shape)):
-            raise ObservationError(f"cache.{name}: expected shape [L={want[0]}, B={batch}, T, {want[3]}, {want[4]}], "
-                                   f"got {list(shape)}")
-    if cache.mask.shape != (batch, cache.keys.shape[2]):
-        raise ObservationError(f"cache.mask: expected shape [{batch}, {cache.keys.shape[2]}], got {list(cache.mask.shape)}")
+            raise ObservationError(f"cache.{name}: expected shape {text}, got {list(shape)}")
+    t = cache.keys.shape[4 if head_major else 2]
+    if cache.mask.shape != (batch, t):
+        raise ObservationError(f"cache.mask: expected shape [{batch}, {t}], got {list(cache.mask.shape)}")
     if cache.faults is not None and tuple(cache.faults.shape) != (batch,):
         raise ObservationError(f"cache.faults: expected shape [{batch}], got {list(cache.faults.shape)}")
 

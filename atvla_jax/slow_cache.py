@@ -21,6 +21,31 @@ class SlowCache(NamedTuple):
     faults: jax.Array | None = None  # [B] int32 fault codes of the slow inputs (atvla_jax.input_faults; 0 = valid)
 
 
+class HeadMajorCache(NamedTuple):
+    """The SlowCache in the layout the einsum attention reads (`Compute(cache_layout="head_major")`): the slow
+    stream lays it out once, so the fast-stream calls that reuse it do not each transpose it."""
+    keys: jax.Array  # [L, B, Hkv, Dh, T]
+    values: jax.Array  # [L, B, Hkv, T, Dh]
+    mask: jax.Array  # [B, T] bool
+    faults: jax.Array | None = None  # [B] int32
+
+
+def cache_length(cache) -> int:
+    """T, the number of cached slow-stream tokens, in either layout."""
+    return cache.mask.shape[-1]
+
+
+def to_layout(cache, layout: str):
+    """The same cache in `layout` ("token_major" -> SlowCache, "head_major" -> HeadMajorCache): a transpose."""
+    if layout == "head_major" and not isinstance(cache, HeadMajorCache):
+        return HeadMajorCache(cache.keys.transpose(0, 1, 3, 4, 2), cache.values.transpose(0, 1, 3, 2, 4), cache.mask,
+                              cache.faults)
+    if layout == "token_major" and isinstance(cache, HeadMajorCache):
+        return SlowCache(cache.keys.transpose(0, 1, 4, 2, 3), cache.values.transpose(0, 1, 3, 2, 4), cache.mask,
+                         cache.faults)
+    return cache
+
+
 def init_cache_projection(key, cfg: Config) -> dict:
     """Per expert layer K and V projections from the slow width: `[L, D_slow, Hkv, Dh]` each."""
     kk, kv = jax.random.split(key)
@@ -33,9 +58,13 @@ def init_cache_projection(key, cfg: Config) -> dict:
     }
 
 
-def cache_projection(params: dict, tokens: jax.Array, mask: jax.Array) -> SlowCache:
-    """Slow-stream output `[B, T, D_slow]` and its mask `[B, T]` -> SlowCache."""
+def cache_projection(params: dict, tokens: jax.Array, mask: jax.Array,
+                     layout: str = "token_major") -> SlowCache | HeadMajorCache:
+    """Slow-stream output `[B, T, D_slow]` and its mask `[B, T]` -> SlowCache, or with `layout="head_major"` the
+    same numbers as a HeadMajorCache (`config.CACHE_LAYOUTS`)."""
     x = layer_norm(params["norm"], tokens)
-    keys = jnp.einsum("btm,lmkd->lbtkd", x, params["k"].astype(x.dtype))
-    values = jnp.einsum("btm,lmkd->lbtkd", x, params["v"].astype(x.dtype))
-    return SlowCache(keys=keys, values=values, mask=mask)
+    k, v = params["k"].astype(x.dtype), params["v"].astype(x.dtype)
+    if layout == "head_major":
+        return HeadMajorCache(keys=jnp.einsum("btm,lmkd->lbkdt", x, k), values=jnp.einsum("btm,lmkd->lbktd", x, v),
+                              mask=mask)
+    return SlowCache(keys=jnp.einsum("btm,lmkd->lbtkd", x, k), values=jnp.einsum("btm,lmkd->lbtkd", x, v), mask=mask)

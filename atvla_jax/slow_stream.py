@@ -49,8 +49,8 @@ def slow_tokens(params: dict, obs_slow: dict, cfg: Config, extra_tokens: jax.Arr
 
 def slow_stream(params: dict, obs_slow: dict, cfg: Config, *, compute: Compute = COMPUTE) -> SlowCache:
     """Full-model params and slow inputs -> SlowCache (keys/values `[L, B, T, Hkv, Dh]`, mask `[B, T]`, the
-    inputs' fault codes `[B]`: `input_faults`)."""
+    inputs' fault codes `[B]`: `input_faults`); a HeadMajorCache with `compute.cache_layout="head_major"`."""
     tokens, mask = slow_tokens(params["slow"], obs_slow, cfg, compute=compute)
     with jax.named_scope("cache_projection"):
-        cache = cache_projection(params["cache_projection"], tokens, mask)
+        cache = cache_projection(params["cache_projection"], tokens, mask, compute.cache_layout)
     return cache._replace(faults=slow_faults(obs_slow, cfg))

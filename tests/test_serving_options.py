@@ -141,3 +141,38 @@ def test_study_variants_name_the_serve_bench_flags_of_each_option():
 
     over = {"fuse_expert": True, "expert_weights": "int8", "euler_steps": 2}
     assert compute_of(parse_args(serve_bench_args(over, {}))) == Compute(**over)
+
+
+def test_a_head_major_cache_gives_the_token_major_actions_exactly(model):
+    """The slow stream's head-major SlowCache (laid out once, as the einsum attention reads it) holds the same
+    numbers as the token-major one, and the fast stream reads it to the same actions."""
+    from atvla_jax.slow_cache import HeadMajorCache, to_layout
+    cfg, params, obs, cache = model
+    head = policy.slow_stream(params, obs, cfg, compute=Compute(cache_layout="head_major"))
+    assert isinstance(head, HeadMajorCache)
+    assert head.keys.shape == (cfg.expert_layers, B, cfg.expert_kv_heads, cfg.expert_head_dim, cache.keys.shape[2])
+    back = to_layout(head, "token_major")
+    np.testing.assert_allclose(np.asarray(back.keys), np.asarray(cache.keys), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(back.values), np.asarray(cache.values))  # the same einsum, permuted
+    ref = actions(model)
+    out, _ = policy.fast_stream(params, head, obs, jax.random.key(1), cfg, compute=Compute(cache_layout="head_major"))
+    assert np.abs(np.asarray(out) - ref).max() <= 1e-5
+    # a token-major cache turned head-major reads to the same actions too (the study's way in)
+    out2, _ = policy.fast_stream(params, to_layout(cache, "head_major"), obs, jax.random.key(1), cfg)
+    assert np.abs(np.asarray(out2) - ref).max() <= 1e-5
+
+
+def test_a_head_major_cache_is_refused_where_it_cannot_be_read(model):
+    from atvla_jax.observations import ObservationError
+    from atvla_jax.slow_cache import to_layout
+    cfg, params, obs, cache = model
+    with pytest.raises(ValueError, match="cache_layout='head_major' is the einsum attention's layout"):
+        Compute(cache_layout="head_major", expert_attention="dot_product")
+    with pytest.raises(ValueError, match="cache_layout='nope': expected one of"):
+        Compute(cache_layout="nope")
+    head = to_layout(cache, "head_major")
+    with pytest.raises(ValueError, match="a head-major SlowCache is read by the einsum attention, not 'dot_product'"):
+        policy.fast_stream(params, head, obs, jax.random.key(1), cfg, compute=Compute(expert_attention="dot_product"))
+    bad = head._replace(keys=head.keys.transpose(0, 1, 4, 2, 3))  # token-major keys in a head-major cache
+    with pytest.raises(ObservationError, match=r"cache.keys: expected shape \[L=\d+, B=4, \d+, \d+, T\]"):
+        policy.fast_stream(params, bad, obs, jax.random.key(1), cfg)

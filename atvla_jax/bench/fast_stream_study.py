@@ -119,10 +119,14 @@ def serving_variants(device: str, cfg):
     both = {**fused, **int8}
     attention = "cudnn" if device == "gpu" else "dot_product"
     # most wanted first (a time box that cuts the study short keeps these): the reference, 1 and 2 Euler steps (the
-    # distilled students' cost, train.distill), then fused + int8 (slower than the reference at 5 steps on an H100,
+    # distilled students' cost, train.distill), the cache in the layout the attention reads (no per-call transpose:
+    # ~0.16 ms of a 1-step call on an H200, 2026-12-21), then fused + int8 (slower than the reference at 5 steps on an H100,
     # 2026-12-21: docs/performance.md); unrolled programs compile slowest
+    head_major = {"cache_layout": "head_major"}
     return [("baseline (fori + graphs)" if graphs else "baseline (fori)", {}, graphs),
             ("1 Euler step", {"euler_steps": 1}, graphs),
+            ("1 Euler step, head-major cache", {"euler_steps": 1, **head_major}, graphs),
+            ("head-major cache", head_major, graphs),
             ("2 Euler steps", {"euler_steps": 2}, graphs),
             ("fused + int8", both, graphs),
             ("fused + int8, 1 Euler step", {**both, "euler_steps": 1}, graphs),
@@ -162,6 +166,8 @@ def serve_bench_args(overrides: dict, options: dict) -> list[str] | None:
         out += ["--expert-weights", compute["expert_weights"]]
     if compute.get("euler_steps"):
         out += ["--euler-steps", str(compute["euler_steps"])]
+    if "cache_layout" in compute:
+        out += ["--cache-layout", compute["cache_layout"]]
     if options:
         flag = lambda v: str(v).lower() if isinstance(v, bool) else v  # noqa: E731  (XLA_FLAGS spells true/false)
         out += ["--xla-flags", " ".join(f"--{k}={flag(v)}" for k, v in options.items())]
@@ -187,7 +193,7 @@ def run(args):
     from atvla_jax.bench.trace_summary import format_summary
     from atvla_jax.flow_matching import sampler_steps
     from atvla_jax.serving_params import serving_params
-    from atvla_jax.slow_cache import SlowCache
+    from atvla_jax.slow_cache import SlowCache, to_layout
 
     device = jax.devices()[0]
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
@@ -224,7 +230,8 @@ def run(args):
         if vcfg.expert_layers != cfg.expert_layers:
             p = {**params, "expert": {**params["expert"], "blocks": params["expert"]["blocks"][:vcfg.expert_layers]}}
         p = serving_params(p, vcompute)  # the fused / int8 form where the variant reads one
-        cs = [c._replace(keys=c.keys[:vcfg.expert_layers], values=c.values[:vcfg.expert_layers]) for c in caches]
+        cs = [to_layout(c._replace(keys=c.keys[:vcfg.expert_layers], values=c.values[:vcfg.expert_layers]),
+                        vcompute.cache_layout) for c in caches]  # head-major: as the slow stream would hand it over
         row = {"variant": name, "overrides": overrides, "compiler_options": options,
                "serve_bench_args": serve_bench_args(overrides, options), "euler_steps": sampler_steps(vcfg, vcompute),
                "bytes_per_step": tree_bytes(p) + tree_bytes(cs[0])}  # what each Euler step must read

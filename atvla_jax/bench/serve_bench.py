@@ -4,12 +4,12 @@
                                     [--steps N] [--batch B] [--iters N] [--json PATH] [--xla-flags "..."]
                                     [--unroll-steps] [--attention-impl einsum|dot_product|cudnn|pallas]
                                     [--expert-kernels jnp|pallas] [--fuse-expert] [--expert-weights float|int8]
-                                    [--euler-steps N]
+                                    [--euler-steps N] [--cache-layout token_major|head_major]
 
 slow = `policy.slow_stream`, fast = `policy.fast_stream` on a cached SlowCache, apply = `policy.policy_apply`
-(both streams in one program, the 1:1 path). The last six flags are `config.Compute`'s fields
+(both streams in one program, the 1:1 path). The last seven flags are `config.Compute`'s fields
 (`unroll_steps`, `expert_attention`, `expert_dense`, and the serving options of issue 16 `fuse_expert`,
-`expert_weights`, `euler_steps`; the params are put in their form once, `serving_params`, after the bf16 cast);
+`expert_weights`, `euler_steps`, `cache_layout`; the params are put in their form once, `serving_params`, after the bf16 cast);
 values from before `Compute` (`xla`) are still read. `--steps` changes the model config's flow steps, `--euler-steps`
 only the sampler's: the same program.
 
@@ -32,7 +32,7 @@ import time
 
 from atvla_jax.bench.timing import (measure_bandwidth, measure_matmul_rate, peak_memory, percentiles, program_flops,
                                     random_obs, time_calls, tree_bytes)
-from atvla_jax.config import (EXPERT_ATTENTIONS, EXPERT_DENSES, EXPERT_WEIGHTS, LEGACY_COMPUTE, Compute,
+from atvla_jax.config import (CACHE_LAYOUTS, EXPERT_ATTENTIONS, EXPERT_DENSES, EXPERT_WEIGHTS, LEGACY_COMPUTE, Compute,
                               legacy_compute_value)
 
 MIN_ITERS = 100  # fewer timed calls make p99 a single sample
@@ -60,6 +60,9 @@ def parse_args(argv=None):
     p.add_argument("--expert-weights", default="float", choices=EXPERT_WEIGHTS,
                    help="Compute.expert_weights: int8 = weight-only int8 expert blocks (issue 16)")
     p.add_argument("--euler-steps", type=int, default=0, help="Compute.euler_steps (0: the config's flow steps)")
+    p.add_argument("--cache-layout", default="token_major", choices=CACHE_LAYOUTS,
+                   help="Compute.cache_layout: head_major = the slow stream lays the SlowCache out as the einsum "
+                        "attention reads it, once, instead of every fast-stream call (issue 16)")
     return p.parse_args(argv)
 
 
@@ -73,7 +76,8 @@ def compute_of(args):
     return Compute(dtype={"bf16": "bfloat16", "f32": "float32"}[args.dtype], unroll_steps=args.unroll_steps,
                    expert_attention=legacy_compute_value("attention_impl", args.attention_impl),
                    expert_dense=legacy_compute_value("expert_kernels", args.expert_kernels),
-                   fuse_expert=args.fuse_expert, expert_weights=args.expert_weights, euler_steps=args.euler_steps)
+                   fuse_expert=args.fuse_expert, expert_weights=args.expert_weights, euler_steps=args.euler_steps,
+                   cache_layout=args.cache_layout)
 
 
 def run(args):
