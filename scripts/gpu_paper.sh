@@ -11,7 +11,8 @@
 #   SEEDS    training seeds of the headline rows (default "0 1 2"); a seed's finished cells are not made again
 #   NPROC (4), BUDGET (570 s for the call), EVAL_T (seconds kept for the cells, 200)
 #   RUN (runs/paper). Its demos are made there with train.paper's seed and count (the CPU's 534 MB are too big to
-#   carry), so they match the CPU's up to the machines' float differences
+#   carry), in the code's physics: since pick_place's and stamp's revisions that is another recipe (`demo_physics`
+#   in the key), so every model is retrained and every cell of TARGET is made anew (none of the CPU's is reused)
 # $OUT: timings.txt (card, stage times, the plan before and after), cells.tgz (RUN/cells/*.json made in this call,
 # each with the step and sha256 of the checkpoint it evaluated, paths relative to RUN), train.log and eval.log (each
 # process's last lines). Here: `tar -xzf cells.tgz -C runs/paper --skip-old-files`, then

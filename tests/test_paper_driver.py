@@ -444,3 +444,28 @@ def test_a_revised_task_physics_gives_its_cells_new_keys_and_no_other(tmp_path, 
         real_get(name), physics=real_get(name).physics + (name == "pick_place")))
     after = {t: runner.result_path(j) for t, j in cells.items()}
     assert after["pick_place"] != before["pick_place"] and after["stamp"] == before["stamp"]
+
+
+def test_demos_of_a_revised_physics_make_another_recipe(tmp_path, capsys):
+    """A model trained on demos of a revised task's physics is another recipe: every one of its cells (any task) gets
+    a new key; demos of no revised task keep the key of before; the manifest of the demo folder says which."""
+    import envs_mjx.tasks as tasks_lib
+    run = str(tmp_path / "run")
+    ex0 = Model("finetune", "Ex0")
+    cells = [paper.Job("eval", ex0, 0, t, Condition()) for t in ("pick_place", "open_drawer")]
+    now = paper.Runner(paper.parse_args(["table2", "--run", run]))  # no demos yet: what `demos` would make now
+    revised = {t: tasks_lib.get(t).physics for t in paper.ALL_TASKS if tasks_lib.get(t).physics}
+    assert now.demo_physics == revised and now.recipe(ex0)["demo_physics"] == revised
+    zeros = [f"{t}=0" for t in revised]
+    before = paper.Runner(paper.parse_args(["table2", "--run", run, "--demo-physics", *zeros]))
+    assert "demo_physics" not in before.recipe(ex0)
+    assert all(now.result_path(j) != before.result_path(j) for j in cells)  # open_drawer's too: its model changed
+    os.makedirs(os.path.join(run, "demos"))
+    with open(os.path.join(run, "demos", "manifest.json"), "w") as f:
+        json.dump({"tasks": list(paper.ALL_TASKS), "physics": {"stamp": 1}}, f)
+    made = paper.Runner(paper.parse_args(["table2", "--run", run]))
+    assert made.demo_physics == {"stamp": 1}
+    for bad in (["nope=1"], ["stamp=-1"], ["stamp"]):
+        with pytest.raises(SystemExit):
+            paper.parse_args(["table2", "--run", run, "--demo-physics", *bad])
+        assert "--demo-physics" in capsys.readouterr().err

@@ -196,6 +196,21 @@ class Runner:
                       "baseline": args.baseline_steps or (PAPER_SMALL_STEPS["baseline"] if small
                                                           else preset(args.config, "pretrain").steps)}
         self._rollouts: dict = {}
+        self.demo_physics = self._demo_physics()
+
+    def _demo_physics(self) -> dict:
+        """{task: revision} of the physics the demos were (or will be) rolled out in, the revised tasks only
+        (`TaskSpec.physics` > 0): the demo folder's manifest where it exists, else what `demos` would make now,
+        `--demo-physics` overriding either (to name the recipe of cells measured on earlier demos)."""
+        import envs_mjx.tasks as tasks_lib
+        revisions = {t: tasks_lib.get(t).physics for t in ALL_TASKS}
+        manifest = os.path.join(self.demos, "manifest.json")
+        if os.path.isfile(manifest):
+            with open(manifest) as f:
+                m = json.load(f)
+            revisions = {t: int(m.get("physics", {}).get(t, 0)) for t in m.get("tasks", ALL_TASKS)}
+        revisions.update(self.args.demo_physics or {})
+        return {t: n for t, n in sorted(revisions.items()) if n}
 
     # where things are
     def stage_dir(self, model: Model, seed: int) -> str:
@@ -216,7 +231,9 @@ class Runner:
         return {"config": a.config,
                 "pretrained": a.pretrained or f"made in the run folder: {self.steps['pretrain']} steps",
                 "demos": a.demos or f"made in the run folder: {a.demo_episodes} episodes per task",
-                "batch": a.batch, "train_args": a.train_args, "steps": self.steps[model.kind]}
+                "batch": a.batch, "train_args": a.train_args, "steps": self.steps[model.kind],
+                # demos of a revised task's physics make another recipe (none revised: the key of before)
+                **({"demo_physics": self.demo_physics} if self.demo_physics else {})}
 
     def result_path(self, job: Job) -> str:
         """RUN/cells/<model>_s<seed>_<task>_<condition>_<hash>.json (RUN/fig3/... for fig3); the hash covers the
@@ -444,6 +461,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                        "RUN/pretrain, trained here if missing; 'none': train it here)")
     p.add_argument("--demos", default=None, help="an existing demo folder of all six tasks (default: RUN/demos)")
     p.add_argument("--demo-episodes", type=int, default=256, help="demos per task when made here")
+    p.add_argument("--demo-physics", nargs="+", default=None, metavar="TASK=N",
+                   help="the physics revisions the demos were made in (default: the demo folder's manifest, else the "
+                        "code's): part of every cell's key; e.g. pick_place=0 stamp=0 names the cells measured on "
+                        "the demos made before those tasks' revisions")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds of the headline rows")
     p.add_argument("--pretrain-steps", type=int, default=None)
     p.add_argument("--finetune-steps", type=int, default=None)
@@ -493,6 +514,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     for flag in ("pretrain_steps", "finetune_steps", "baseline_steps", "batch"):
         if getattr(a, flag) is not None and getattr(a, flag) < 1:
             p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: expected an integer >= 1")
+    if a.demo_physics is not None:
+        pairs = {}
+        for item in a.demo_physics:
+            task, _, n = item.partition("=")
+            if task not in ALL_TASKS or not n.isdigit():
+                p.error(f"--demo-physics {item}: expected TASK=N with TASK one of {', '.join(ALL_TASKS)} and N >= 0")
+            pairs[task] = int(n)
+        a.demo_physics = pairs
     m = re.fullmatch(r"(\d+)/(\d+)", a.shard)
     if not m or not int(m.group(1)) < int(m.group(2)):
         p.error(f"--shard {a.shard}: expected K/N with 0 <= K < N")
