@@ -39,6 +39,7 @@ def fails(capsys, argv, message):
     (["eval", "--temporal-ensemble", "0.01"], "--temporal-ensemble re-plans every control step: pass --exec-steps 1"),
     (["eval", "--temporal-ensemble", "-1", "--exec-steps", "1"], "--temporal-ensemble -1.0: expected a finite number"),
     (["eval", "--exec-steps-held", "-1"], "--exec-steps-held -1: expected an integer >= 0"),
+    (["eval", "--samples", "0"], "--samples 0: expected an integer >= 1"),
     (["eval", "--exec-steps", "1", "--temporal-ensemble", "0.01", "--exec-steps-held", "2"],
      "--temporal-ensemble and --exec-steps-held are two chunk schedules"),
     (["all", "--demo-episodes", "0"], "--demo-episodes 0: expected an integer >= 1"),

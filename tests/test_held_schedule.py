@@ -153,3 +153,18 @@ def test_the_cli_default_schedule_is_16_free_1_held(argv, held):
     assert args.exec_steps_held == held
     if not argv:
         assert (args.exec_steps, args.held_switch) == (16, "plan")
+
+
+def test_averaging_noise_samples_narrows_the_chunk_and_one_sample_is_the_default():
+    """`samples=K` executes the mean of K noise draws of each chunk: over 8 episodes (8 keys) the first executed
+    action spreads less than one draw's; `samples=1` is the plain schedule exactly."""
+    keys = jax.random.split(jax.random.key(5), 8)
+    one = _rollout(EvalConfig(episodes=8, batch=8, exec_steps=4), 99, keys=keys)
+    default = _rollout(EvalConfig(episodes=8, batch=8, exec_steps=4, samples=1), 99, keys=keys)
+    np.testing.assert_array_equal(np.asarray(one[2]), np.asarray(default[2]))
+    mean8 = _rollout(EvalConfig(episodes=8, batch=8, exec_steps=4, samples=8), 99, keys=keys)
+    arm = np.setdiff1d(np.arange(14), GRIP)
+    spread = lambda states: np.asarray(states)[:, 0, arm].std(0).mean()  # noqa: E731  (first action, across keys)
+    assert spread(mean8[2]) < 0.6 * spread(one[2])  # ~1/sqrt(8) of it for independent draws
+    with pytest.raises(ValueError, match="samples=0: expected an integer >= 1"):
+        EvalConfig(samples=0)

@@ -76,7 +76,7 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     bar.close()
     meta = {"episodes per row": ecfg.episodes, "horizon": ecfg.horizon or "task default",
             "exec_steps": ecfg.exec_steps, "exec_steps_held": ecfg.exec_steps_held, "held_switch": ecfg.held_switch,
-            "temporal_ensemble": ecfg.temporal_ensemble,
+            "temporal_ensemble": ecfg.temporal_ensemble, "samples": ecfg.samples,
             "slow_ratio (gate active, dual-stream variants)": ecfg.slow_ratio,
             "dropout_p": ecfg.dropout_p, "seed": ecfg.seed, "seconds (compile + run) per task/model": timings}
     js, md = write_results(out, evals, meta)

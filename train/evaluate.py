@@ -53,10 +53,11 @@ class EvalConfig:
     temporal_ensemble: float | None = None  # set: ACT's temporal ensembling with weight exp(-k * i) (exec_steps 1)
     exec_steps_held: int | None = None  # set: actions executed per chunk while a gripper holds (exec_steps: while free)
     held_switch: str = "plan"  # when the grip sets the budget: "plan" (each chunk's, when it is planned) or "tick"
+    samples: int = 1  # noise samples of each planned chunk, averaged (in normalized action units) into the one run
 
     def __post_init__(self):
         low = {"episodes": 1, "batch": 1, "horizon": 0, "exec_steps": 1, "slow_ratio": 1, "seed": 0,
-               "exec_steps_held": 1}
+               "exec_steps_held": 1, "samples": 1}
         for name, lo in low.items():
             value = getattr(self, name)
             if name == "exec_steps_held" and value is None:
@@ -156,7 +157,13 @@ def make_rollout(env, cfg: policy.Config, ecfg: EvalConfig, stats: NormStats, re
             cache = jax.lax.cond(refresh, lambda: slow(s), lambda: cache)
             since = jnp.where(refresh, 1, since + 1)
             keep = (jax.random.uniform(k_drop) < keep_prob).astype(jnp.float32)
-            actions, prob = policy.fast_stream(params, cache, fast_inputs(s.obs, keep, stats), k_fast, cfg, compute)
+            inputs = fast_inputs(s.obs, keep, stats)
+            if ecfg.samples == 1:
+                actions, prob = policy.fast_stream(params, cache, inputs, k_fast, cfg, compute)
+            else:  # the chunk's mean over `samples` noise draws (same cache, same inputs: the gate's prob is one)
+                actions, prob = jax.vmap(lambda k: policy.fast_stream(params, cache, inputs, k, cfg, compute))(
+                    jax.random.split(k_fast, ecfg.samples))
+                actions, prob = actions.mean(0), prob[0]
             chunk = decode(actions[0], s.obs["state"], stats)  # [H, 14] absolute targets
             gate_on = (prob[0] > cfg.gate_threshold) if cfg.uses_gate else jnp.zeros((), bool)
             info = {"gate_prob": prob[0], "gate_on": gate_on, "slow_refresh": refresh, "planned": jnp.ones((), bool)}

@@ -123,6 +123,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--temporal-ensemble", type=float, default=None, metavar="K",
                    help="ACT's temporal ensembling (train/temporal_ensemble.py): re-plan every step and execute the "
                         "mean of all chunks' predictions, weights exp(-K * i) from the oldest; needs --exec-steps 1")
+    g.add_argument("--samples", type=int, default=1, metavar="K",
+                   help="noise samples drawn for each planned chunk and averaged into the one executed (default 1: "
+                        "one draw; K > 1 costs K fast-stream passes per plan)")
     g.add_argument("--exec-steps-held", type=int, default=None, metavar="K",
                    help="actions executed per chunk while a gripper holds something (its measured closure trails the "
                         "command: proprioception only); default 1 when --exec-steps is larger, so the default run "
@@ -169,7 +172,7 @@ def validate(args, p: argparse.ArgumentParser) -> argparse.Namespace:
               "--grounding-batch": (args.grounding_batch, 1),
               "--horizon": (args.horizon, 0), "--exec-steps": (args.exec_steps, 1),
               "--exec-steps-held": (args.exec_steps_held, 0), "--eval-seed": (args.eval_seed, 0),
-              "--on-demos": (args.on_demos, 0), "--video": (args.video, 0)}
+              "--on-demos": (args.on_demos, 0), "--video": (args.video, 0), "--samples": (args.samples, 1)}
     for flag, (value, low) in counts.items():
         if value is not None and value < low:
             p.error(f"{flag} {value}: expected an integer >= {low}")
@@ -450,7 +453,7 @@ def eval_config(args):
     return EvalConfig(episodes=args.episodes, batch=min(args.eval_batch, args.episodes), horizon=args.horizon,
                       exec_steps=args.exec_steps, seed=1000 + args.seed if args.eval_seed is None else args.eval_seed,
                       demo_seed=args.on_demos, temporal_ensemble=args.temporal_ensemble,
-                      exec_steps_held=args.exec_steps_held, held_switch=args.held_switch)
+                      exec_steps_held=args.exec_steps_held, held_switch=args.held_switch, samples=args.samples)
 
 
 def stage_eval(args, models: list[str] | None = None) -> list[dict]:
