@@ -14,7 +14,8 @@
 # 197 s on an H100, 2026-12-21), LOAD_T (70 s: each row's compile and loading, past its training budget: 373 s wall for 305 s).
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers).
 # $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
-# eval_<row>.json (gpu_eval.sh's eval_all.json of the row): <= 7 files.
+# eval_<row>.json (gpu_eval.sh's eval_all.json of the row), exports_<k>.tgz (two rows' exported weights each): <= 8 files
+# for four rows.
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
@@ -58,6 +59,16 @@ for r in $ROWS; do
   echo "== $r ($(row_args "$r")): $(python -c "from train import checkpoint as c; print('step', c.read_meta(c.latest('$RUN/row_$r/pretrain/ckpt'))['step'])" 2>/dev/null || echo 'no checkpoint')" | tee -a "$OUT_DIR/timings.txt"
   grep -v "Failed to import" "$RUN/pretrain_$r.log" | tail -4
 done > "$OUT_DIR/pretrain.log"
+# each row's weights, params only (train.export: ~5.5 MB for sim_small; a training checkpoint with its AdamW moments
+# and EMA is ~20 MB, over $OUT's 16 MB a file), two rows per tarball: exports_1.tgz, exports_2.tgz, ...
+n=0; set -- ; for r in $ROWS; do
+  [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
+  python -m train.export --model "$RUN/row_$r/pretrain" --out "$RUN/export/row_$r" --demos "$RUN/demos" > /dev/null 2>&1 || continue
+  set -- "$@" "row_$r"
+  if [ $# = 2 ]; then n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "$@"; set -- ; fi
+done
+[ $# = 0 ] || { n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "$@"; }
+stamp export
 for r in $ROWS; do  # every row's eval at once: one process per row and task
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
   ( GPU_SETUP_DONE=1 MODEL="$RUN/row_$r/pretrain" OUT="$RUN/evalout_$r" RUN="$RUN/eval_$r" TASKS="${TASKS:-pick_place open_drawer stamp}" \
