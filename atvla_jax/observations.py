@@ -94,16 +94,16 @@ def check_fast(obs: dict, cfg: Config, where: str = "obs", batch: int | None = N
 def check_cache(cache, cfg: Config, batch: int) -> None:
     """A SlowCache (`[L, B, T, Hkv, Dh]` keys and values) or a HeadMajorCache (keys `[L, B, Hkv, Dh, T]`, values
     `[L, B, Hkv, T, Dh]`) of `batch` samples, with its mask `[B, T]`."""
-    l, hkv, dh = cfg.expert_layers, cfg.expert_kv_heads, cfg.expert_head_dim
+    l, hkv, dh = cfg.expert_layers, cfg.expert_kv_heads, cfg.expert_head_dim  # None below: T, any length
     head_major = isinstance(cache, HeadMajorCache)
-    wants = {"keys": ((l, batch, hkv, dh, None), f"[L={l}, B={batch}, {hkv}, {dh}, T]"),
-             "values": ((l, batch, hkv, None, dh), f"[L={l}, B={batch}, {hkv}, T, {dh}]")} if head_major else \
-        {name: ((l, batch, None, hkv, dh), f"[L={l}, B={batch}, T, {hkv}, {dh}]") for name in ("keys", "values")}
-    for name, (want, text) in wants.items():
+    wants = {"keys": (l, batch, hkv, dh, None), "values": (l, batch, hkv, None, dh)} if head_major else \
+        {"keys": (l, batch, None, hkv, dh), "values": (l, batch, None, hkv, dh)}
+    for name, want in wants.items():
         shape = getattr(cache, name).shape
         if len(shape) != 5 or any(w is not None and w != s for w, s in zip(want, shape)):
-            raise ObservationError(f"cache.{name}: expected shape {text}, got {list(shape)}")
-    t = cache.keys.shape[4 if head_major else 2]
+            text = ", ".join(["T" if w is None else str(w) for w in want[2:]])
+            raise ObservationError(f"cache.{name}: expected shape [L={l}, B={batch}, {text}], got {list(shape)}")
+    t = cache.keys.shape[wants["keys"].index(None)]
     if cache.mask.shape != (batch, t):
         raise ObservationError(f"cache.mask: expected shape [{batch}, {t}], got {list(cache.mask.shape)}")
     if cache.faults is not None and tuple(cache.faults.shape) != (batch,):

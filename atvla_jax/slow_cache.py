@@ -30,16 +30,11 @@ class HeadMajorCache(NamedTuple):
     faults: jax.Array | None = None  # [B] int32
 
 
-def cache_length(cache) -> int:
-    """T, the number of cached slow-stream tokens, in either layout."""
-    return cache.mask.shape[-1]
-
-
 def to_layout(cache, layout: str):
     """The same cache in `layout` ("token_major" -> SlowCache, "head_major" -> HeadMajorCache): a transpose."""
     if layout == "head_major" and not isinstance(cache, HeadMajorCache):
-        return HeadMajorCache(cache.keys.transpose(0, 1, 3, 4, 2), cache.values.transpose(0, 1, 3, 2, 4), cache.mask,
-                              cache.faults)
+        from atvla_jax.attention import head_major  # the einsum attention's layout, per layer
+        return HeadMajorCache(*jax.vmap(head_major)(cache.keys, cache.values), cache.mask, cache.faults)
     if layout == "token_major" and isinstance(cache, HeadMajorCache):
         return SlowCache(cache.keys.transpose(0, 1, 4, 2, 3), cache.values.transpose(0, 1, 3, 2, 4), cache.mask,
                          cache.faults)

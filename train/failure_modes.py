@@ -36,6 +36,7 @@ import numpy as np
 
 from envs_mjx import tactile
 from envs_mjx.tasks import pick_place, stamp
+from train.main import DEFAULT_HELD  # train.main eval's held budget (a constant: no JAX is imported for it)
 
 # task -> (kind, names): candidate objects the named target is one of ("body": body origins, "geom": geom centres)
 CANDIDATES = {
@@ -216,7 +217,7 @@ def classify_press(grasped: np.ndarray, stamped: np.ndarray, squares: np.ndarray
 
 
 def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed: int = 1000,
-                  exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = 1) -> dict:
+                  exec_steps: int = 16, reach_m: float = 0.02, exec_steps_held: int | None = DEFAULT_HELD) -> dict:
     """{task: classify(...)} for the checkpoint at `model` on the `episodes` eval episodes of each task (those of
     `train.main eval`, `train.evaluate.task_salt`), touch as sensed; the chunk schedule is `train.main eval`'s
     (`exec_steps` while both grippers are free, `exec_steps_held` while one holds; None = always `exec_steps`)."""
