@@ -59,6 +59,10 @@ def sample_actions(params: dict, cond: jax.Array, cache: SlowCache, noise: jax.A
     block_mod, final_mod = time_conditioning(params["expert"], time_grid(cfg, compute), cfg)  # [N, 9, D], [N, 2, D]
     block_mod = layer_modulation(params["expert"], block_mod, compute)  # fuse_expert: [N, L, 9, D]
     layers_kv = layer_caches(cache, compute)
+    # A barrier, not a computation: without it, with 1 Euler step (the loop gone), XLA:GPU fuses the state encoder's
+    # batch-1 GEMV into the first layer's token concatenate, one 164 us kernel of a 2.6 ms call on an H200
+    # (docs/performance.md); the values are the same either way.
+    cond = jax.lax.optimization_barrier(cond)
 
     def velocity(x, i):
         return action_expert(params["expert"], cond, x, block_mod[i][None], final_mod[i][None], layers_kv,

@@ -47,3 +47,18 @@ def test_best_variant_becomes_serve_bench_arguments_that_parse():
     # the flag values from before config.Compute ("xla" for two different things) still read as they meant
     old = compute_of(parse_args(["--attention-impl", "xla", "--expert-kernels", "xla", "--dtype", "bf16"]))
     assert old == config.Compute(dtype="bfloat16", expert_attention="dot_product", expert_dense="jnp")
+
+
+def test_only_names_variants_of_the_set_and_the_optimized_program_can_be_written(tmp_path):
+    import gzip
+
+    import pytest
+
+    from atvla_jax.bench.fast_stream_study import main, write_hlo
+    with pytest.raises(SystemExit, match=r"not all are variants of 'serving', which are \['baseline \(fori\)', '1 Euler"):
+        main(["--config", "sim_small", "--device", "cpu", "--variants", "serving", "--only", "1 Euler step", "no such"])
+    text = jax.jit(lambda x: jnp.concatenate([x, x]) * 2).lower(jnp.ones(3)).compile().as_text()
+    path = write_hlo(str(tmp_path / "hlo"), "1 Euler step, head-major cache", text)
+    assert path.endswith("1_Euler_step_head_major_cache.hlo.txt.gz")
+    with gzip.open(path, "rt") as fh:
+        assert fh.read() == text

@@ -199,6 +199,10 @@ def run(args):
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
     cfg = config.get(args.config, variant=args.variant)
     compute = config.Compute(dtype=dtype)
+    variants = [v for v in VARIANT_SETS[args.variants](args.device, cfg) if not args.only or v[0] in args.only]
+    if args.only and len(variants) != len(args.only):
+        names = [v[0] for v in VARIANT_SETS[args.variants](args.device, cfg)]
+        raise SystemExit(f"--only {args.only}: not all are variants of {args.variants!r}, which are {names}")
     print(f"[fast_stream_study] {cfg.name} {cfg.variant} on {device.platform}:{device.device_kind}, "
           f"jax {jax.__version__}, {dtype}, batch {args.batch}", flush=True)
     # Only the fast-stream parts are used: a 1-layer slow stream keeps the host-side init short.
@@ -223,7 +227,7 @@ def run(args):
               "expert_layers": cfg.expert_layers, "iters": args.iters, "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "complete": False, "rows": []}
     rows = result["rows"]
-    for name, overrides, options in VARIANT_SETS[args.variants](args.device, cfg):
+    for name, overrides, options in variants:
         model_over, compute_over = split_overrides(overrides)
         vcfg, vcompute = dataclasses.replace(cfg, **model_over), dataclasses.replace(compute, **compute_over)
         p = params
@@ -240,6 +244,8 @@ def run(args):
             compiled = policy.fast_stream_jit.lower(p, cs[0], fast_in[0], keys[0], cfg=vcfg, compute=vcompute).compile(
                 compiler_options=options or None)
             row["compile_s"] = time.perf_counter() - t0
+            if args.hlo_dir:  # the optimized program, to read what a kernel of the profile is
+                write_hlo(args.hlo_dir, name, compiled.as_text())
             try:
                 row["launches"] = count_launches(compiled.as_text())
             except Exception as e:  # the HLO text is best-effort
@@ -308,6 +314,16 @@ def profile_calls(compiled, sets, calls: int) -> dict:
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
 
 
+def write_hlo(folder: str, variant: str, text: str) -> str:
+    """Write a variant's optimized HLO as `folder/<variant as a file name>.hlo.txt.gz`; returns the path."""
+    import gzip
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, re.sub(r"[^\w]+", "_", variant).strip("_") + ".hlo.txt.gz")
+    with gzip.open(path, "wt") as fh:
+        fh.write(text)
+    return path
+
+
 def _write(path: str, result: dict):
     with open(path, "w") as fh:
         json.dump(result, fh, indent=1)
@@ -327,6 +343,9 @@ def main(argv=None):
     p.add_argument("--xla-flags", default="", help="appended to XLA_FLAGS before the backend starts")
     p.add_argument("--variants", default="study", choices=sorted(VARIANT_SETS),
                    help="study: where the time goes (default); serving: the serving options of issue 16")
+    p.add_argument("--only", nargs="+", default=None, metavar="VARIANT",
+                   help="run only these variants of the set (their names as the table prints them)")
+    p.add_argument("--hlo-dir", default=None, help="write each variant's optimized HLO there (gzipped text)")
     p.add_argument("--json", default=None)
     run(p.parse_args(argv))
 

@@ -121,7 +121,10 @@ def run(args):
 
     # compile (first call = trace + compile + run), then the caches each call of the fast stream reads
     slow_fn = lambda o: policy.slow_stream_jit(params, o, cfg=cfg, compute=compute)  # noqa: E731
-    fast_fn = lambda c, o, k: policy.fast_stream_jit(params, c, o, k, cfg=cfg, compute=compute)  # noqa: E731
+    # the fast stream gets the params it reads (`observations.fast_parts`), as a deployment's fast loop would: handing
+    # it the slow stream's ~500 leaves too costs ~0.7 ms of host time per call on go1 (2026-12-21, H200)
+    fast_params = {k: params[k] for k in observations.fast_parts(cfg)}
+    fast_fn = lambda c, o, k: policy.fast_stream_jit(fast_params, c, o, k, cfg=cfg, compute=compute)  # noqa: E731
     apply_fn = lambda s, f, k: policy.policy_apply_jit(params, s, f, k, cfg=cfg, compute=compute)  # noqa: E731
     compile_s = {}
     t0 = time.perf_counter()
@@ -150,7 +153,6 @@ def run(args):
     # floors from rates measured now, on this device
     bandwidth = measure_bandwidth(args.device)
     matmul_rate = measure_matmul_rate(args.device, jnp.dtype(dtype))
-    fast_params = {k: v for k, v in params.items() if k not in ("slow", "cache_projection")}
     cache_bytes = tree_bytes(caches[0])
     bytes_read = {
         "slow": tree_bytes({"slow": params["slow"], "cache_projection": params["cache_projection"]}),
