@@ -9,10 +9,13 @@
 #   noema  --ema 0                             (no weight EMA: the recipe has 0.999)
 #   state  --state-noise 0.1                   (Gaussian noise on the normalized state, against the copycat shortcut)
 #   perstep --action-norm chunk_step           (action stats per chunk step and dimension, train/normalization.py)
+#   px64   --set image_size=64 patch_size=16   (64 px cameras, patch 16: the same 16 tokens per camera as 32 px / 8;
+#          trained on demos and scenes of its own rendered at 64 px, RUN/demos64 and RUN/scenes64, made only when
+#          px64 is in ROWS; its eval runs the env at 64 px, the model's image_size: train/closed_loop.py)
 # DEMOS (256 per task), SCENES (8192 per task), STEPS (16000), BATCH (128), TASKS (the eval's: pick_place open_drawer
 # stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (200 s kept for the eval: four rows' evals in parallel took
 # 197 s on an H100, 2026-12-21), LOAD_T (70 s: each row's compile and loading, past its training budget: 373 s wall for 305 s).
-# SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers).
+# SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers; TRAIN_TASKS: fewer of the six).
 # $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
 # eval_<row>.json (gpu_eval.sh's eval_all.json of the row), exports_<k>.tgz (two rows' exported weights each): <= 8 files
 # for four rows.
@@ -21,7 +24,7 @@ set -uo pipefail
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
 OUT_DIR="${OUT:-runs/gpu_practitioner_out}"; RUN="${RUN:-runs/gpu_practitioner}"
 ROWS="${ROWS:-base conv shift noema}"
-TRAIN_TASKS="stamp wipe_vase unscrew_lid unzip_bag pick_place open_drawer"
+TRAIN_TASKS="${TRAIN_TASKS:-stamp wipe_vase unscrew_lid unzip_bag pick_place open_drawer}"  # fewer: a dry run
 mkdir -p "$OUT_DIR" "$RUN"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT_DIR/timings.txt" 2>/dev/null || true
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
@@ -33,26 +36,32 @@ row_args() {
     noema) echo "--ema 0" ;;
     state) echo "--state-noise 0.1" ;;
     perstep) echo "--action-norm chunk_step" ;;
+    px64) echo "--set image_size=64 patch_size=16" ;;
     *) echo "unknown row $1" >&2; return 1 ;;
   esac
 }
 for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
-for t in $TRAIN_TASKS; do
-  [ -f "$RUN/demos_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
-    --horizon 200 --chunk "${DEMOS:-256}" --out "$RUN/demos_$t" > "$RUN/gen_$t.log" 2>&1 &
-  [ -f "$RUN/scenes_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "${SCENES:-8192}" --seed 1000 \
-    --chunk 1024 --out "$RUN/scenes_$t" > "$RUN/scenes_$t.log" 2>&1 &
-done
+px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera size (px)
+sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
+SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
+for px in $SIZES; do s=$(sfx "$px"); for t in $TRAIN_TASKS; do
+  [ -f "$RUN/demos${s}_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
+    --horizon 200 --chunk "${DEMOS:-256}" --image-size "$px" --out "$RUN/demos${s}_$t" > "$RUN/gen${s}_$t.log" 2>&1 &
+  [ -f "$RUN/scenes${s}_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "${SCENES:-8192}" --seed 1000 \
+    --chunk 1024 --image-size "$px" --out "$RUN/scenes${s}_$t" > "$RUN/scenes${s}_$t.log" 2>&1 &
+done; done
 wait; stamp demos
-python -c "from train.demos import merge; merge([f'$RUN/demos_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos')"
-python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes')"
+for px in $SIZES; do s=$(sfx "$px")
+  python -c "from train.demos import merge; merge([f'$RUN/demos${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos$s')"
+  python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes$s')"
+done
 LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-200} - ${LOAD_T:-70} - 15 ))  # LOAD_T: compile + loading past the budget
 echo "pretrain time budget per row: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
 for r in $ROWS; do
   # shellcheck disable=SC2046
-  python -m train.main pretrain --run "$RUN/row_$r" --demos "$RUN/demos" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
+  python -m train.main pretrain --run "$RUN/row_$r" --demos "$RUN/demos$(sfx "$(px_of "$r")")" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
     --batch "${BATCH:-128}" --ckpt-every "${STEPS:-16000}" --max-minutes "$(python -c "print(max($LEFT, 30) / 60)")" \
-    --scenes "$RUN/scenes" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
+    --scenes "$RUN/scenes$(sfx "$(px_of "$r")")" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
 done
 wait; stamp pretrain
 for r in $ROWS; do
@@ -63,7 +72,7 @@ done > "$OUT_DIR/pretrain.log"
 # and EMA is ~20 MB, over $OUT's 16 MB a file), two rows per tarball: exports_1.tgz, exports_2.tgz, ...
 n=0; set -- ; for r in $ROWS; do
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
-  python -m train.export --model "$RUN/row_$r/pretrain" --out "$RUN/export/row_$r" --demos "$RUN/demos" > /dev/null 2>&1 || continue
+  python -m train.export --model "$RUN/row_$r/pretrain" --out "$RUN/export/row_$r" --demos "$RUN/demos$(sfx "$(px_of "$r")")" > /dev/null 2>&1 || continue
   set -- "$@" "row_$r"
   if [ $# = 2 ]; then n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "$@"; set -- ; fi
 done
