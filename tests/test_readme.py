@@ -19,3 +19,9 @@ def test_readme_doc_links_exist():
     assert links, "README links no docs"
     missing = [l for l in links if not (ROOT / l).exists()]
     assert not missing, f"README links missing docs: {missing}"
+
+
+def test_the_files_conftest_schedules_first_exist():
+    import conftest
+    missing = [name for name in conftest.HEAVY_FIRST if not (ROOT / "tests" / name).exists()]
+    assert not missing, f"tests/conftest.py HEAVY_FIRST names files that are gone: {missing}"

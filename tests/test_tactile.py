@@ -1,4 +1,6 @@
 """Touch physics sanity: known loads read as known forces; markers and images follow the load."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -44,14 +46,23 @@ def model(mass, pad=0.02, load=BOX):
   return mujoco.MjModel.from_xml_string(xml.replace("{mass}", str(mass)).replace("{pad}", str(pad)))
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _settle_steps(m, d, steps):
+  """`steps` physics steps in one program; the model is an argument, so loads of one shape share the compile."""
+  return jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(m, d), d)
+
+
+# the sensor in one program per pad set (eagerly, every op of the contact pipeline compiles on its own)
+_read = jax.jit(tactile.read, static_argnums=(3, 4, 5))
+
+
 def settle(mass, push=0.0, steps=1000, pad=0.02, load=BOX):
   mj = model(mass, pad, load)
   m = mjx.put_model(mj)
   d = mjx.make_data(m)
   if push:
     d = d.replace(xfrc_applied=d.xfrc_applied.at[1, 0].set(push))
-  step = jax.jit(lambda d: jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(m, d), d))
-  d = step(d)
+  d = _settle_steps(m, d, steps)
   pad = (mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, "pad"),)
   return m, d, pad
 
@@ -85,12 +96,12 @@ def test_marker2d_and_vt_image_are_zero_without_contact_and_grow_with_load(rest)
   mj = model(1.0)
   mj.qpos0[2] = 0.3
   m = mjx.put_model(mj)
-  d = mjx.forward(m, mjx.make_data(m))
-  free = tactile.read(key, m, d, (0,), PAD_HALF)
+  d = jax.jit(mjx.forward)(m, mjx.make_data(m))
+  free = _read(key, m, d, (0,), PAD_HALF, tactile.SensorConfig())
   assert np.all(np.asarray(free["marker2d"]) == 0)
   img = np.asarray(free["vt_image"])
   assert img.shape == (1, 16, 16, 3) and np.all(img[..., 0] == 0) and np.allclose(img[..., 1:], 0.5)
-  reads = {mass: tactile.read(key, *rest[mass][:2], rest[mass][2], PAD_HALF) for mass in (1.0, 2.0)}
+  reads = {mass: _read(key, *rest[mass][:2], rest[mass][2], PAD_HALF, tactile.SensorConfig()) for mass in (1.0, 2.0)}
   marker = {k: np.abs(np.asarray(v["marker2d"])).sum() for k, v in reads.items()}
   red = {k: np.asarray(v["vt_image"])[..., 0].sum() for k, v in reads.items()}
   assert 0 < marker[1.0] < marker[2.0]
