@@ -27,7 +27,8 @@ GRIP = np.asarray(GRIP_DIMS)
 
 class ArmEnv:
     """The state is the last action executed; from step `hold_from` on, the grippers stop 0.5 short of their
-    command (an object between the fingers). `hold_from` may be a function of the reset key (per episode)."""
+    command (an object between the fingers). `hold_from` is a function of the reset key (per episode), or None: the
+    first word of the reset key's data (`hold_keys`), so that every hold step runs the one compiled program."""
 
     horizon, stage_names, n_stages = 8, ("grasp",), 1
 
@@ -43,7 +44,7 @@ class ArmEnv:
                      done=jnp.zeros((), bool), info={"step": t})
 
     def reset(self, key):
-        hold = self.hold_from(key) if callable(self.hold_from) else jnp.asarray(self.hold_from, jnp.int32)
+        hold = jax.random.key_data(key)[0].astype(jnp.int32) if self.hold_from is None else self.hold_from(key)
         return self._state(jnp.zeros((), jnp.int32), hold, jnp.zeros(14))
 
     def step(self, state, action):
@@ -52,11 +53,24 @@ class ArmEnv:
         return self._state(t, state.data["hold"], action.at[GRIP].add(-short))
 
 
+def hold_keys(hold_from: int, n: int = 2):
+    """`n` keys whose data starts with `hold_from` (the reset keys of an ArmEnv without a `hold_from` function)."""
+    return jax.random.wrap_key_data(jnp.asarray([[hold_from, 1 + i] for i in range(n)], jnp.uint32))
+
+
 def _rollout(ecfg, hold_from, cfg=TINY, keys=None):
+    """`hold_from`: the step from which every episode holds, or a function of the reset key; `keys` the policy's
+    and the reset keys (default: two fixed policy keys, and `hold_keys(hold_from)` to reset)."""
     stats = NormStats(*(np.zeros(14, np.float32) if i % 2 == 0 else np.ones(14, np.float32) for i in range(4)))
-    rollout = make_rollout(ArmEnv(hold_from), cfg, ecfg, stats, probe=lambda s: s.obs["state"])
-    keys = jax.random.split(jax.random.key(1), 2) if keys is None else keys
-    return rollout(policy.init_params(jax.random.key(0), cfg), keys, keys, jnp.float32(1.0))
+    reset_keys = keys
+    if callable(hold_from):
+        env = ArmEnv(hold_from)
+    elif keys is None:  # the hold step travels in the reset keys: one program for every hold step
+        env, keys, reset_keys = ArmEnv(None), jax.random.split(jax.random.key(1), 2), hold_keys(hold_from)
+    else:
+        env = ArmEnv(lambda key: jnp.asarray(hold_from, jnp.int32))
+    rollout = make_rollout(env, cfg, ecfg, stats, probe=lambda s: s.obs["state"])
+    return rollout(policy.init_params(jax.random.key(0), cfg), keys, reset_keys, jnp.float32(1.0))
 
 
 def test_holding_is_the_fingers_stopping_short_of_their_command():

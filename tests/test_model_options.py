@@ -91,8 +91,8 @@ def test_privileged_input_and_probe_loss_have_finite_gradients():
     cfg = _cfg(privileged_dim=8, aux_privileged=1.0, adaln_zero=False)
     params = policy.init(jax.random.PRNGKey(0), cfg)
     batch = _batch(cfg)
-    (total, metrics), grads = jax.value_and_grad(lambda p: policy.loss(p, batch, jax.random.PRNGKey(2), cfg),
-                                                 has_aux=True)(params)
+    (total, metrics), grads = jax.jit(jax.value_and_grad(lambda p, b: policy.loss(p, b, jax.random.PRNGKey(2), cfg),
+                                                         has_aux=True))(params, batch)  # one compile, not per op
     assert np.isclose(float(total), float(metrics["action_loss"] + metrics["probe_loss"]), rtol=1e-5)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
     assert float(jnp.abs(grads["privileged_probe"]["mlp"]["fc2"]["w"]).sum()) > 0

@@ -55,8 +55,9 @@ def test_the_teacher_as_its_own_student_at_its_steps_has_zero_loss(teacher):
 def test_distill_loss_gradients_are_finite_and_reach_the_student_expert(teacher):
     demos, path = teacher
     lp = load_policy(path)
-    grads = jax.grad(lambda p: distill_loss(p, lp.params["expert"], _batch(demos, lp), jax.random.key(0), lp.cfg,
-                                            student_steps=2)[0])(lp.params)
+    batch = _batch(demos, lp)
+    grads = jax.jit(jax.grad(lambda p, t, b: distill_loss(p, t, b, jax.random.key(0), lp.cfg, student_steps=2)[0]))(
+        lp.params, lp.params["expert"], batch)  # jitted: one compile, not an eager dispatch per op
     flat = checkpoint.flatten(grads)
     assert all(np.isfinite(np.asarray(g)).all() for g in flat.values())
     assert sum(float(np.abs(np.asarray(g)).sum()) for k, g in flat.items() if k.startswith("expert/")) > 0
