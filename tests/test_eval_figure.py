@@ -73,17 +73,25 @@ def test_empty_or_malformed_input_is_a_clear_error(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists() and not (tmp_path / "summary.png").exists()
 
 
-def _faked_closed_loop(monkeypatch, calls: list):
-    """train.closed_loop with the sim and the model faked; `calls` gets (task, task_index) per evaluate_task."""
+def _faked_closed_loop(monkeypatch, calls: list, image_size=lambda path: 32, made=None):
+    """train.closed_loop with the sim and the model faked; `calls` gets (task, task_index) per evaluate_task;
+    `image_size(path)` the model's camera size; `made` (a list) gets (task, image_size) per env made."""
     import types
 
     import train.closed_loop as closed_loop
-    lp = types.SimpleNamespace(cfg=types.SimpleNamespace(variant="Ex0", name="sim_small", image_size=32,
-                                                         tactile_mode="none", keep_state_in_contact=False),
-                               meta={"step": 1, "sha256": "0"}, stats=None, params=None, compute=None)
-    monkeypatch.setattr(closed_loop, "load_policy", lambda path: lp)
+
+    def load(path):
+        cfg = types.SimpleNamespace(variant="Ex0", name="sim_small", image_size=image_size(path), tactile_mode="none",
+                                    keep_state_in_contact=False)
+        return types.SimpleNamespace(cfg=cfg, meta={"step": 1, "sha256": "0"}, stats=None, params=None, compute=None)
+
+    def make(task, **kw):
+        if made is not None:
+            made.append((task, kw["image_size"]))
+        return task
+    monkeypatch.setattr(closed_loop, "load_policy", load)
     monkeypatch.setattr(closed_loop, "touch_modes", lambda cfg, ecfg: {"none": None})
-    monkeypatch.setattr(closed_loop.envs_mjx, "make", lambda task, **kw: task)
+    monkeypatch.setattr(closed_loop.envs_mjx, "make", make)
     monkeypatch.setattr(closed_loop, "make_rollout", lambda *a, **kw: None)
 
     def evaluate_task(rollout, params, env, task_index, ecfg, modes, progress=None):
@@ -120,3 +128,13 @@ def test_a_tasks_eval_episodes_do_not_depend_on_the_task_list(tmp_path, monkeypa
     closed_loop.evaluate_models(["m"], ["stamp", "pick_place"], EvalConfig(episodes=8, batch=8, demo_seed=0),
                                 str(tmp_path / "demo"), progress=False)
     assert calls == [("stamp", task_id("stamp")), ("pick_place", task_id("pick_place"))]
+
+
+def test_each_model_is_evaluated_on_images_of_its_own_size(tmp_path, monkeypatch):
+    """Models of 32 and 64 px in one eval: each task's env is made once per camera size, each model on its own."""
+    from train.evaluate import EvalConfig
+    made = []
+    closed_loop = _faked_closed_loop(monkeypatch, [], image_size=lambda path: 64 if "px64" in path else 32, made=made)
+    closed_loop.evaluate_models(["a", "px64", "b"], ["stamp", "pick_place"], EvalConfig(episodes=8, batch=8),
+                                str(tmp_path / "e"), progress=False)
+    assert made == [("stamp", 32), ("stamp", 64), ("pick_place", 32), ("pick_place", 64)]

@@ -48,9 +48,11 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
     bar = tqdm(total=total, desc="eval episodes", disable=not progress, dynamic_ncols=True)
     timings = {}
     for task in tasks:
-        env = envs_mjx.make(task, image_size=policies[0][1].cfg.image_size)
+        envs = {}  # one env per camera size the models read: a 64-px model is evaluated on 64-px images
         physics = tasks_lib.physics_key(task)  # a revision of the task's physics makes its parts new
         for e, (path, lp), modes in zip(evals, policies, modes_of):
+            size = lp.cfg.image_size
+            env = envs[size] if size in envs else envs.setdefault(size, envs_mjx.make(task, image_size=size))
             index = task_salt(task, ecfg.demo_seed)  # the task's episodes, whatever else is evaluated with it
             if video > 0:
                 from train.video import write_videos
