@@ -85,7 +85,7 @@ def test_the_privileged_vector_changes_across_reset_keys(scripted):
 
 def test_the_privileged_target_moves_with_the_grasped_object(scripted):
   frames = scripted[2]
-  priv, xpos = frames["privileged"][:, :LIFT_BY], frames["target_xpos"][:, :LIFT_BY]
+  priv = frames["privileged"][:, :LIFT_BY]
   grasped = frames["success"][:, :LIFT_BY, 0]
   np.testing.assert_allclose(frames["privileged"][..., :3], frames["target_xpos"], atol=1e-6)  # every frame
   assert grasped[:, -1].all(), "the scripted controller should have grasped and lifted within LIFT_BY"

@@ -52,7 +52,9 @@ def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: s
         physics = tasks_lib.physics_key(task)  # a revision of the task's physics makes its parts new
         for e, (path, lp), modes in zip(evals, policies, modes_of):
             size = lp.cfg.image_size
-            env = envs[size] if size in envs else envs.setdefault(size, envs_mjx.make(task, image_size=size))
+            if size not in envs:
+                envs[size] = envs_mjx.make(task, image_size=size)
+            env = envs[size]
             index = task_salt(task, ecfg.demo_seed)  # the task's episodes, whatever else is evaluated with it
             if video > 0:
                 from train.video import write_videos

@@ -199,10 +199,11 @@ def run(args):
     dtype = {"bf16": "bfloat16", "f32": "float32"}[args.dtype]
     cfg = config.get(args.config, variant=args.variant)
     compute = config.Compute(dtype=dtype)
-    variants = [v for v in VARIANT_SETS[args.variants](args.device, cfg) if not args.only or v[0] in args.only]
+    every = VARIANT_SETS[args.variants](args.device, cfg)
+    variants = [v for v in every if not args.only or v[0] in args.only]
     if args.only and len(variants) != len(args.only):
-        names = [v[0] for v in VARIANT_SETS[args.variants](args.device, cfg)]
-        raise SystemExit(f"--only {args.only}: not all are variants of {args.variants!r}, which are {names}")
+        raise SystemExit(f"--only {args.only}: not all are variants of {args.variants!r}, which are "
+                         f"{[v[0] for v in every]}")
     print(f"[fast_stream_study] {cfg.name} {cfg.variant} on {device.platform}:{device.device_kind}, "
           f"jax {jax.__version__}, {dtype}, batch {args.batch}", flush=True)
     # Only the fast-stream parts are used: a 1-layer slow stream keeps the host-side init short.
