@@ -9,12 +9,17 @@
 #   noema  --ema 0                             (no weight EMA: the recipe has 0.999)
 #   state  --state-noise 0.1                   (Gaussian noise on the normalized state, against the copycat shortcut)
 #   perstep --action-norm chunk_step           (action stats per chunk step and dimension, train/normalization.py)
+#   wide   --set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6  (a slow stream of twice the depth and 1.5x
+#          the width: 2.87M params against the recipe's 1.41M, 11 MB in f32, still under the 16 MB a shipped checkpoint
+#          may take)
 #   px64   --set image_size=64 patch_size=16   (64 px cameras, patch 16: the same 16 tokens per camera as 32 px / 8;
 #          trained on demos and scenes of its own rendered at 64 px, RUN/demos64 and RUN/scenes64, made only when
 #          px64 is in ROWS; its eval runs the env at 64 px, the model's image_size: train/closed_loop.py)
 # DEMOS (256 per task), SCENES (8192 per task), STEPS (16000), BATCH (128), TASKS (the eval's: pick_place open_drawer
 # stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (200 s kept for the eval: four rows' evals in parallel took
 # 197 s on an H100, 2026-12-21), LOAD_T (70 s: each row's compile and loading, past its training budget: 373 s wall for 305 s).
+# EVAL=0 stops after the export (training gets the eval's time); EVAL_ONLY=1 runs only the eval of rows already trained
+# in RUN (the next call on the same warm machine, whose runs/ are kept).
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers; TRAIN_TASKS: fewer of the six).
 # $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
 # eval_<row>.json (gpu_eval.sh's eval_all.json of the row), exports_<k>.tgz (two rows' exported weights each): <= 8 files
@@ -36,6 +41,7 @@ row_args() {
     noema) echo "--ema 0" ;;
     state) echo "--state-noise 0.1" ;;
     perstep) echo "--action-norm chunk_step" ;;
+    wide) echo "--set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6" ;;
     px64) echo "--set image_size=64 patch_size=16" ;;
     *) echo "unknown row $1" >&2; return 1 ;;
   esac
@@ -44,6 +50,7 @@ for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
 px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera size (px)
 sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
+if [ -z "${EVAL_ONLY:-}" ]; then
 for px in $SIZES; do s=$(sfx "$px"); for t in $TRAIN_TASKS; do
   [ -f "$RUN/demos${s}_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
     --horizon 200 --chunk "${DEMOS:-256}" --image-size "$px" --out "$RUN/demos${s}_$t" > "$RUN/gen${s}_$t.log" 2>&1 &
@@ -55,6 +62,7 @@ for px in $SIZES; do s=$(sfx "$px")
   python -c "from train.demos import merge; merge([f'$RUN/demos${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos$s')"
   python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes$s')"
 done
+[ "${EVAL:-1}" = 0 ] && EVAL_T=0
 LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-200} - ${LOAD_T:-70} - 15 ))  # LOAD_T: compile + loading past the budget
 echo "pretrain time budget per row: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
 for r in $ROWS; do
@@ -78,6 +86,8 @@ n=0; set -- ; for r in $ROWS; do
 done
 [ $# = 0 ] || { n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "$@"; }
 stamp export
+fi
+[ "${EVAL:-1}" = 0 ] && exit 0
 for r in $ROWS; do  # every row's eval at once: one process per row and task
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
   ( GPU_SETUP_DONE=1 MODEL="$RUN/row_$r/pretrain" OUT="$RUN/evalout_$r" RUN="$RUN/eval_$r" TASKS="${TASKS:-pick_place open_drawer stamp}" \
