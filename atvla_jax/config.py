@@ -102,6 +102,9 @@ class Config:
     vision_stem: str = "linear"  # "linear": one dense map per p x p patch (ViT); "conv": `conv_stem`, a few 3x3
     # convolutions down to the same token grid
     stem_channels: int = 32  # first conv's channels of the conv stem (doubling at every stride-2 conv)
+    keypoints: int = 0  # > 0: K spatial-softmax keypoints per camera (`spatial_softmax`: where K learned features
+    # are in the full-resolution image, sub-pixel), embedded and added to that camera's tokens; 0 = none
+    keypoint_channels: int = 32  # channels of the keypoints' full-resolution 3x3 conv
     vit_layers: int = 0
     vit_width: int = 128
     vit_heads: int = 4
@@ -300,7 +303,7 @@ def split_legacy(fields: dict) -> tuple[dict, Compute]:
 
 # Ranges of the numeric fields (every other int field is a size: >= 1). Checked on every construction, so a
 # config from `--set`, `dataclasses.replace` or a checkpoint's JSON never reaches the model with a size of 0.
-_AT_LEAST_ZERO = {"Config": ("privileged_dim", "vit_layers", "slow_layers"), "Compute": ("euler_steps",)}
+_AT_LEAST_ZERO = {"Config": ("privileged_dim", "vit_layers", "slow_layers", "keypoints"), "Compute": ("euler_steps",)}
 _POSITIVE_FLOATS = ("vit_mlp_ratio", "mlp_ratio", "expert_mlp_ratio", "time_beta_a", "time_beta_b")
 _NONNEGATIVE_FLOATS = ("aux_privileged", "gate_loss_weight")
 

@@ -12,6 +12,7 @@
 #   wide   --set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6  (a slow stream of twice the depth and 1.5x
 #          the width: 2.87M params against the recipe's 1.41M, 11 MB in f32, still under the 16 MB a shipped checkpoint
 #          may take)
+#   kp     --set keypoints=16                  (16 spatial-softmax keypoints per camera added to its tokens)
 #   px64   --set image_size=64 patch_size=16   (64 px cameras, patch 16: the same 16 tokens per camera as 32 px / 8;
 #          trained on demos and scenes of its own rendered at 64 px, RUN/demos64 and RUN/scenes64, made only when
 #          px64 is in ROWS; its eval runs the env at 64 px, the model's image_size: train/closed_loop.py)
@@ -42,6 +43,7 @@ row_args() {
     state) echo "--state-noise 0.1" ;;
     perstep) echo "--action-norm chunk_step" ;;
     wide) echo "--set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6" ;;
+    kp) echo "--set keypoints=16" ;;
     px64) echo "--set image_size=64 patch_size=16" ;;
     *) echo "unknown row $1" >&2; return 1 ;;
   esac
