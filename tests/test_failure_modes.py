@@ -1,7 +1,7 @@
 """train.failure_modes.classify on hand-built tracks with a known answer."""
 import numpy as np
 
-from train.failure_modes import classify, classify_place, classify_press
+from train.failure_modes import classify, classify_place, classify_press, miss_towards_other
 
 
 def test_classify_known_tracks():
@@ -24,6 +24,10 @@ def test_classify_known_tracks():
     np.testing.assert_allclose([out["reached_not_held"]["dx_mm_median"], out["reached_not_held"]["dy_mm_median"]],
                                [0.0, 15.0])  # the signed parts: +y of the target
     assert out["reached_none"]["t_closest_median"] == 1.0 and out["success"]["t_closest_median"] == 0.5
+    # episode 3 missed 4 cm along x, straight towards candidate 1 (10 cm away): 0.4 of the way there
+    np.testing.assert_allclose([out["reached_none"][k] for k in ("towards_other_share", "towards_other_cos_median",
+                                                                 "between_s_median", "other_distance_mm_median")],
+                               [1.0, 1.0, 0.4, 100.0])
     touch = np.zeros((4, t))
     touch[2, 1] = 5.0  # episode 2's pad pressed on the target without holding it
     out_t = classify(np.array([True, False, False, False]), pads, cands, np.zeros(4, int), reach_m=0.02, touch=touch)
@@ -86,3 +90,16 @@ def test_classify_press_known_presses():
     np.testing.assert_allclose(out["off_centre"]["off_centre_mm_median"], 50.0)
     assert out["touched_none"]["off_centre_mm_median"] is None  # never pressed: no offset while pressing
     assert out["other"]["centred_force_max_median"] is None
+
+
+def test_miss_towards_other_counts_only_misses_within_45_degrees():
+    cands = np.zeros((3, 3, 3))
+    cands[:, 1] = [0.0, 0.05, 0.0]   # the nearest other candidate: 5 cm along +y
+    cands[:, 2] = [-0.3, 0.0, 0.0]   # a farther one
+    at = np.array([[0.0, 0.02, 0.0],   # towards it, 0.4 of the way
+                   [0.03, 0.0, 0.0],   # perpendicular
+                   [0.0, -0.01, 0.0]])  # away
+    out = miss_towards_other(at, cands, np.zeros(3, int), np.ones(3, bool))
+    np.testing.assert_allclose([out["towards_other_share"], out["towards_other_cos_median"], out["between_s_median"],
+                                out["other_distance_mm_median"]], [1 / 3, 0.0, 0.0, 50.0], atol=1e-9)
+    assert miss_towards_other(at, cands, np.zeros(3, int), np.zeros(3, bool))["between_s_median"] is None

@@ -128,7 +128,36 @@ def classify(first_stage: np.ndarray, pads: np.ndarray, cands: np.ndarray, targe
                      "t_closest_median": float(np.median(t_star[ok] / max(t - 1, 1))) if ok.any() else None}
         if touched is not None:
             out[name]["touched_share"] = float(touched[mask].mean()) if mask.any() else None
+    if k > 1:
+        out["reached_none"].update(miss_towards_other(at, cands[rows, t_star], target,
+                                                      classes["reached_none"] & np.isfinite(to_target)))
     return out
+
+
+def miss_towards_other(at: np.ndarray, cands_at: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict:
+    """Whether misses fall towards another candidate, as a policy that blends two objects' positions would.
+
+    at [N, 3]: pads minus the named object at the closest step; cands_at [N, K, 3]: every candidate then. For
+    each episode in `mask`, u = the nearest other candidate minus the named one (xy) and the miss m = at's xy:
+    `towards_other_share`, the share of misses within 45 degrees of u (a quarter if the misses are isotropic);
+    `towards_other_cos_median`, the median of cos(m, u); `between_s_median`, the median of m . u / |u|^2 (0: on
+    the named object, 1: on the other one, 0.5 half-way) and `other_distance_mm_median`, the median |u|."""
+    n, k = cands_at.shape[:2]
+    rows = np.arange(n)
+    u_all = cands_at[:, :, :2] - cands_at[rows, target][:, None, :2]  # [N, K, 2]
+    d_all = np.where(np.arange(k)[None, :] == target[:, None], np.inf, np.linalg.norm(u_all, axis=-1))
+    u = u_all[rows, d_all.argmin(1)]
+    m = at[:, :2]
+    dot = (m * u).sum(-1)
+    cos = dot / np.maximum(np.linalg.norm(m, axis=-1) * np.linalg.norm(u, axis=-1), 1e-12)
+    ok = mask & np.isfinite(cos)
+    if not ok.any():
+        return {"towards_other_share": None, "towards_other_cos_median": None, "between_s_median": None,
+                "other_distance_mm_median": None}
+    return {"towards_other_share": float((cos[ok] > np.cos(np.pi / 4)).mean()),
+            "towards_other_cos_median": float(np.median(cos[ok])),
+            "between_s_median": float(np.median(dot[ok] / np.maximum((u[ok] ** 2).sum(-1), 1e-12))),
+            "other_distance_mm_median": median_mm(np.linalg.norm(u, axis=-1), ok)}
 
 
 def classify_place(grasped: np.ndarray, placed: np.ndarray, cands: np.ndarray, target: np.ndarray,
