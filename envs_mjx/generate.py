@@ -40,8 +40,9 @@ def nonfinite_episodes(arrays: dict) -> list[int]:
 
 
 def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_size: int = 32,
-             horizon: int | None = None, progress: bool = True) -> dict:
-  """Write shards + manifest for `tasks`; returns the manifest."""
+             horizon: int | None = None, progress: bool = True, noise=None) -> dict:
+  """Write shards + manifest for `tasks`; returns the manifest. `noise`: an `envs_mjx.dart.ActionNoise` (DART demos:
+  the oracle's command plus that noise executed, the clean command recorded) or None (clean demos)."""
   import envs_mjx
   from envs_mjx import rollout
   import envs_mjx.tasks as tasks_lib
@@ -52,7 +53,8 @@ def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_s
   horizon = horizon or max(s.horizon for s in specs)
   manifest = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "horizon": horizon,
               "control_dt": envs_mjx.CONTROL_DT, "image_size": image_size, "fields": {}, "tokenizer": None,
-              "shards": [], "stage_names": {}, "task_ids": {}, "instructions": {}, "physics": {}}
+              "shards": [], "stage_names": {}, "task_ids": {}, "instructions": {}, "physics": {},
+              "action_noise": None if noise is None else noise.check()._asdict()}
   bar = tqdm(total=episodes * len(tasks), unit="ep", disable=not progress)
   for name in tasks:
     env = envs_mjx.make(name, image_size=image_size, horizon=horizon)
@@ -80,7 +82,8 @@ def generate(tasks, episodes: int, seed: int, out: str, chunk: int = 32, image_s
       bar.update(arrays["task_id"].shape[0])
       bar.set_postfix(task=name)
 
-    rollout.run_chunked(env, seed, episodes, min(chunk, episodes), recorded=True, on_chunk=write, salt=tid)
+    rollout.run_chunked(env, seed, episodes, min(chunk, episodes), recorded=True, on_chunk=write, salt=tid,
+                        noise=noise)
   bar.close()
   with open(os.path.join(out, "manifest.json"), "w") as f:
     json.dump(manifest, f, indent=1)
@@ -97,12 +100,24 @@ def main(argv=None) -> int:
   p.add_argument("--chunk", type=int, default=32, help="envs per batch (bounds memory)")
   p.add_argument("--image-size", type=int, default=32)
   p.add_argument("--horizon", type=int, default=None, help="control steps (default: the longest task's)")
+  p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                 help="DART demos (envs_mjx/dart.py): std in metres of a smooth random offset on each arm's executed "
+                      "position (the clean command is recorded); 0 = clean demos")
+  p.add_argument("--action-noise-rho", type=float, default=0.9, metavar="RHO",
+                 help="per-step correlation of that offset, in [0, 1)")
   a = p.parse_args(argv)
   tasks = list(envs_mjx.tasks()) if a.task == "all" else [a.task]
   for t in tasks:
     if t not in envs_mjx.tasks():
       p.error(f"unknown task {t!r}; valid tasks: {', '.join(envs_mjx.tasks())}")
-  m = generate(tasks, a.episodes, a.seed, a.out, a.chunk, a.image_size, a.horizon)
+  noise = None
+  if a.action_noise:
+    from envs_mjx.dart import ActionNoise
+    try:
+      noise = ActionNoise(a.action_noise, a.action_noise_rho).check()
+    except ValueError as e:
+      p.error(str(e))
+  m = generate(tasks, a.episodes, a.seed, a.out, a.chunk, a.image_size, a.horizon, noise=noise)
   print(f"wrote {len(m['shards'])} shards for {', '.join(tasks)} to {a.out}")
   return 0
 

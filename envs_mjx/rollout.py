@@ -89,17 +89,26 @@ def record_frame(state, action) -> dict:
 
 
 def episode(env: Env, key, blind: bool = False, record: Callable | None = record_frame,
-            horizon: int | None = None):
-  """One scripted episode (vmap it): (final State, per-frame records `record(state, action)` [T, ...] or None)."""
-  frame = None if record is None else (lambda s, action, nxt, info: record(s, action))
-  return run_episode(env, scripted_controller(env, blind), key, horizon or env.horizon, frame)
+            horizon: int | None = None, noise=None):
+  """One scripted episode (vmap it): (final State, per-frame records `record(state, action)` [T, ...] or None).
+
+  noise: an `envs_mjx.dart.ActionNoise` (or None): the env executes the oracle's command plus that noise and the
+  record's action is the clean command (DART demos)."""
+  if noise is None:
+    controller = scripted_controller(env, blind)
+    frame = None if record is None else (lambda s, action, nxt, info: record(s, action))
+  else:
+    from envs_mjx.dart import noisy_scripted_controller  # dart builds on this module
+    controller = noisy_scripted_controller(env, noise, blind)
+    frame = None if record is None else (lambda s, action, nxt, clean: record(s, clean))
+  return run_episode(env, controller, key, horizon or env.horizon, frame)
 
 
 @functools.lru_cache(maxsize=None)
-def batched_episode(env: Env, blind: bool, recorded: bool):
-  """A jitted `keys [n, 2] -> (final states, frames [n, T, ...])` for one env."""
+def batched_episode(env: Env, blind: bool, recorded: bool, noise=None):
+  """A jitted `keys [n, 2] -> (final states, frames [n, T, ...])` for one env (`noise`: `episode`'s)."""
   rec = record_frame if recorded else None
-  return jax.jit(jax.vmap(lambda k: episode(env, k, blind, rec)))
+  return jax.jit(jax.vmap(lambda k: episode(env, k, blind, rec, noise=noise)))
 
 
 def episode_keys(seed: int, n: int, salt: int = 0):
@@ -109,13 +118,13 @@ def episode_keys(seed: int, n: int, salt: int = 0):
 
 
 def run_chunked(env: Env, seed: int, episodes: int, chunk: int, blind: bool = False,
-                recorded: bool = False, on_chunk: Callable | None = None, salt: int = 0):
-  """Roll out `episodes` in chunks of `chunk` envs; calls on_chunk(start, states, frames).
+                recorded: bool = False, on_chunk: Callable | None = None, salt: int = 0, noise=None):
+  """Roll out `episodes` in chunks of `chunk` envs; calls on_chunk(start, states, frames). `noise`: `episode`'s.
 
   Returns the per-episode final success flags [episodes, n_stages] (host numpy).
   """
   import numpy as np
-  fn = batched_episode(env, blind, recorded)
+  fn = batched_episode(env, blind, recorded, noise)
   keys = episode_keys(seed, episodes, salt)
   out = []
   for start in range(0, episodes, chunk):
