@@ -12,6 +12,8 @@
 #   wide   --set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6  (a slow stream of twice the depth and 1.5x
 #          the width: 2.87M params against the recipe's 1.41M, 11 MB in f32, still under the 16 MB a shipped checkpoint
 #          may take)
+#   dart   the recipe on DART demos (envs_mjx/dart.py: a smooth random offset of DART_SIGMA = 0.01 m std on each arm's
+#          executed position, the oracle's clean command recorded; RUN/demosdart, made only when dart is in ROWS)
 #   kp     --set keypoints=16                  (16 spatial-softmax keypoints per camera added to its tokens)
 #   px64   --set image_size=64 patch_size=16   (64 px cameras, patch 16: the same 16 tokens per camera as 32 px / 8;
 #          trained on demos and scenes of its own rendered at 64 px, RUN/demos64 and RUN/scenes64, made only when
@@ -36,7 +38,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
 row_args() {
   case "$1" in
-    base) echo "" ;;
+    base|dart) echo "" ;;
     conv) echo "--set vision_stem=conv" ;;
     shift) echo "--aug-shift 2" ;;
     noema) echo "--ema 0" ;;
@@ -52,6 +54,8 @@ for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
 px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera size (px)
 sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
+demos_of() { [ "$1" = dart ] && echo "$RUN/demosdart" || echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
+DART=""; case " $ROWS " in *" dart "*) DART=1 ;; esac
 if [ -z "${EVAL_ONLY:-}" ]; then
 for px in $SIZES; do s=$(sfx "$px"); for t in $TRAIN_TASKS; do
   [ -f "$RUN/demos${s}_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
@@ -59,7 +63,12 @@ for px in $SIZES; do s=$(sfx "$px"); for t in $TRAIN_TASKS; do
   [ -f "$RUN/scenes${s}_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "${SCENES:-8192}" --seed 1000 \
     --chunk 1024 --image-size "$px" --out "$RUN/scenes${s}_$t" > "$RUN/scenes${s}_$t.log" 2>&1 &
 done; done
+if [ -n "$DART" ]; then for t in $TRAIN_TASKS; do
+  [ -f "$RUN/demosdart_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
+    --horizon 200 --chunk "${DEMOS:-256}" --action-noise "${DART_SIGMA:-0.01}" --out "$RUN/demosdart_$t" > "$RUN/gendart_$t.log" 2>&1 &
+done; fi
 wait; stamp demos
+[ -z "$DART" ] || python -c "from train.demos import merge; merge([f'$RUN/demosdart_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demosdart')"
 for px in $SIZES; do s=$(sfx "$px")
   python -c "from train.demos import merge; merge([f'$RUN/demos${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos$s')"
   python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes$s')"
@@ -69,7 +78,7 @@ LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-200} - ${LOAD_T:-70} - 
 echo "pretrain time budget per row: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
 for r in $ROWS; do
   # shellcheck disable=SC2046
-  python -m train.main pretrain --run "$RUN/row_$r" --demos "$RUN/demos$(sfx "$(px_of "$r")")" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
+  python -m train.main pretrain --run "$RUN/row_$r" --demos "$(demos_of "$r")" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
     --batch "${BATCH:-128}" --ckpt-every "${STEPS:-16000}" --max-minutes "$(python -c "print(max($LEFT, 30) / 60)")" \
     --scenes "$RUN/scenes$(sfx "$(px_of "$r")")" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
 done
@@ -82,7 +91,7 @@ done > "$OUT_DIR/pretrain.log"
 # and EMA is ~20 MB, over $OUT's 16 MB a file), two rows per tarball: exports_1.tgz, exports_2.tgz, ...
 n=0; set -- ; for r in $ROWS; do
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
-  python -m train.export --model "$RUN/row_$r/pretrain" --out "$RUN/export/row_$r" --demos "$RUN/demos$(sfx "$(px_of "$r")")" > /dev/null 2>&1 || continue
+  python -m train.export --model "$RUN/row_$r/pretrain" --out "$RUN/export/row_$r" --demos "$(demos_of "$r")" > /dev/null 2>&1 || continue
   set -- "$@" "row_$r"
   if [ $# = 2 ]; then n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "$@"; set -- ; fi
 done
