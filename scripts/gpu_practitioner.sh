@@ -88,10 +88,13 @@ for r in $ROWS; do
   grep -v "Failed to import" "$RUN/pretrain_$r.log" | tail -4
 done > "$OUT_DIR/pretrain.log"
 # each row's weights, params only (train.export: ~5.5 MB for sim_small; a training checkpoint with its AdamW moments
-# and EMA is ~20 MB, over $OUT's 16 MB a file), two rows per tarball: exports_1.tgz, exports_2.tgz, ...
+# and EMA is ~20 MB, over $OUT's 16 MB a file), two rows per tarball (a row over 7 MB alone): exports_1.tgz, ...
 n=0; set -- ; for r in $ROWS; do
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
   python -m train.export --model "$RUN/row_$r/pretrain" --out "$RUN/export/row_$r" --demos "$(demos_of "$r")" > /dev/null 2>&1 || continue
+  if [ "$(du -sm "$RUN/export/row_$r" | cut -f1)" -gt 7 ]; then  # a big row (wide: ~11 MB) goes alone
+    n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "row_$r"; continue
+  fi
   set -- "$@" "row_$r"
   if [ $# = 2 ]; then n=$((n + 1)); tar -czf "$OUT_DIR/exports_$n.tgz" -C "$RUN/export" "$@"; set -- ; fi
 done
