@@ -109,3 +109,22 @@ def test_privileged_input_and_probe_loss_have_finite_gradients():
     with pytest.raises(ObservationError, match="aux_privileged"):
         policy.loss(params, {k: v for k, v in batch.items() if k != "aux_privileged"}, jax.random.PRNGKey(2), cfg)
     assert "privileged_probe" not in policy.init(jax.random.PRNGKey(0), without)
+
+
+def test_image_swap_of_chosen_cameras_only():
+    """train.image_sensitivity's per-camera swap: no camera swapped moves nothing, all cameras is the default swap,
+    one camera changes a third of the images' pixels."""
+    from train.image_sensitivity import image_sensitivity
+    from train.normalization import NormStats
+    cfg = _cfg(cross_gate_open=True)
+    params = policy.init(jax.random.PRNGKey(0), cfg)
+    b = _batch(cfg)
+    batch = {"slow": b["slow"], "fast": {"state": b["fast"]["state"]}, "actions": b["actions"]}
+    stats = NormStats(*(np.zeros(14, np.float32) if i % 2 == 0 else np.ones(14, np.float32) for i in range(4)))
+    key = jax.random.PRNGKey(1)
+    none = image_sensitivity(params, batch, key, cfg, stats, cameras=())
+    assert none["image_mm"] == 0.0 and none["cache_change"] == 0.0 and none["image_change"] == 0.0
+    every = image_sensitivity(params, batch, key, cfg, stats, cameras=tuple(range(cfg.n_cameras)))
+    assert every == image_sensitivity(params, batch, key, cfg, stats)
+    one = image_sensitivity(params, batch, key, cfg, stats, cameras=(1,))
+    assert 0.0 < one["image_change"] < every["image_change"] and one["image_mm"] > 0.0

@@ -60,9 +60,13 @@ def probe_errors_mm(params, slow: dict, target: jax.Array, cfg, std) -> dict:
             "goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
 
 
-def _measure(params, batch, key, cfg, stats):
+def _measure(params, batch, key, cfg, stats, cameras=None):
     slow, fast = batch["slow"], batch["fast"]
-    swapped = {**slow, "images": jnp.roll(slow["images"], 1, axis=0)}
+    rolled = jnp.roll(slow["images"], 1, axis=0)  # [B, C, H, W, 3]
+    if cameras is not None:  # swap only these cameras' images; the others stay the frame's own
+        keep = ~np.isin(np.arange(slow["images"].shape[1]), cameras)
+        rolled = jnp.where(jnp.asarray(keep)[None, :, None, None, None], slow["images"], rolled)
+    swapped = {**slow, "images": rolled}
     k1, k2 = jax.random.split(key)
     cache = policy.slow_stream(params, slow, cfg)
     cache_sw = policy.slow_stream(params, swapped, cfg)
@@ -84,9 +88,10 @@ def _measure(params, batch, key, cfg, stats):
     }
 
 
-def image_sensitivity(params, batch: dict, key, cfg: policy.Config, stats: NormStats) -> dict:
-    """The swap test on a model batch (`train.dataset.to_model_batch` of a `DemoDataset.sample`); floats."""
-    return {k: float(v) for k, v in jax.device_get(_measure(params, batch, key, cfg, stats)).items()}
+def image_sensitivity(params, batch: dict, key, cfg: policy.Config, stats: NormStats, cameras=None) -> dict:
+    """The swap test on a model batch (`train.dataset.to_model_batch` of a `DemoDataset.sample`); floats.
+    `cameras`: indices of the cameras whose images are swapped (None: all of them)."""
+    return {k: float(v) for k, v in jax.device_get(_measure(params, batch, key, cfg, stats, cameras)).items()}
 
 
 def probe_batch(dataset, frames: int, cfg: policy.Config, stats: NormStats, seed: int = 12345) -> dict:
@@ -111,6 +116,8 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
+    p.add_argument("--per-camera", action="store_true",
+                   help="also swap each camera alone (envs_mjx.scene.CAMERA_NAMES order): which view moves the actions")
     a = p.parse_args(argv)
     lp = load_policy(a.model)
     ds = DemoDataset(a.demos, tasks=a.tasks or lp.meta["extra"].get("tasks"),
@@ -118,6 +125,12 @@ def main(argv=None) -> int:
                      privileged=lp.cfg.reads_privileged and "privileged" in _fields(a.demos))
     batch = probe_batch(ds, a.frames, lp.cfg, lp.stats, seed=a.seed)
     out = image_sensitivity(lp.params, batch, jax.random.PRNGKey(a.seed), lp.cfg, lp.stats)
+    if a.per_camera:
+        from envs_mjx.scene import CAMERA_NAMES
+        for k in range(lp.cfg.n_cameras):
+            name = CAMERA_NAMES[k] if k < len(CAMERA_NAMES) else str(k)
+            one = image_sensitivity(lp.params, batch, jax.random.PRNGKey(a.seed), lp.cfg, lp.stats, cameras=(k,))
+            out[f"camera_{name}"] = {key: one[key] for key in ("image_mm", "cache_change", "image_change")}
     out.update(model=a.model, demos=a.demos, frames=a.frames, step=lp.meta.get("step"))
     print(json.dumps(out, indent=1))
     if a.json:
