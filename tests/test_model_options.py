@@ -128,3 +128,27 @@ def test_image_swap_of_chosen_cameras_only():
     assert every == image_sensitivity(params, batch, key, cfg, stats)
     one = image_sensitivity(params, batch, key, cfg, stats, cameras=(1,))
     assert 0.0 < one["image_change"] < every["image_change"] and one["image_mm"] > 0.0
+
+
+def test_probe_error_by_distance_bins_each_frame_once_by_the_right_grippers_distance():
+    from train.image_sensitivity import probe_error_by_distance
+    from train.normalization import NormStats
+    cfg = _cfg(aux_privileged=1.0)
+    params = policy.init(jax.random.PRNGKey(0), cfg)
+    b = _batch(cfg)
+    truth = np.zeros((B, 8), np.float32)                    # the object at the origin, unit stats: raw = normalized
+    state = np.zeros((B, 14), np.float32)
+    state[:, 7] = [0.01, 0.05, 0.5]                          # right gripper 1 cm, 5 cm, 50 cm from it
+    state[2, 13] = 1.0                                        # the far one's gripper closed
+    batch = {"slow": b["slow"], "fast": {"state": jnp.asarray(state)}, "aux_privileged": jnp.asarray(truth)}
+    ones, zeros = np.ones(14, np.float32), np.zeros(14, np.float32)
+    stats = NormStats(zeros, ones, zeros, ones, privileged_mean=np.zeros(8, np.float32),
+                      privileged_std=np.ones(8, np.float32))
+    rows = probe_error_by_distance(params, batch, cfg, stats, edges=(0.0, 0.03, 0.1, 1.0))
+    assert [r["frames"] for r in rows] == [1, 1, 1] and [r["open_frames"] for r in rows] == [1, 1, 0]
+    from atvla_jax.privileged_probe import privileged_probe
+    from atvla_jax.slow_stream import slow_tokens
+    tokens, mask = slow_tokens(params["slow"], batch["slow"], cfg)
+    read = np.asarray(privileged_probe(params["privileged_probe"], tokens, mask))
+    np.testing.assert_allclose([r["object_mm"] for r in rows], 1000 * np.linalg.norm(read[:, :3], axis=-1), rtol=1e-5)
+    assert rows[2]["open_object_mm"] is None

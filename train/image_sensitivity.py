@@ -60,6 +60,35 @@ def probe_errors_mm(params, slow: dict, target: jax.Array, cfg, std) -> dict:
             "goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
 
 
+RIGHT_POS = slice(7, 10)  # the right gripper's x, y, z in the 14-D state
+RIGHT_GRIP = 13  # its grip (1 = closed)
+
+
+def probe_error_by_distance(params, batch: dict, cfg, stats: NormStats, edges=(0.0, 0.03, 0.06, 0.1, 0.2, 10.0)) -> list:
+    """The probe's object error on each frame, binned by how far the right gripper is from the object then.
+
+    A slow stream that reads the object's position better when the gripper is close (its wrist camera sees it at
+    many times the head camera's scale) shows falling errors towards the first bin; the policy could then correct
+    its approach on the way down. Rows `{"from_mm", "to_mm", "frames", "object_mm", "open_frames", "open_object_mm"}`
+    (means over the bin's frames; `open_*`: only frames whose right gripper is open, the approach, not the hold)."""
+    tokens, mask = policy.model.slow_tokens(params["slow"], batch["slow"], cfg)
+    read = policy.model.privileged_probe(params["privileged_probe"], tokens, mask)
+    std, mean = np.asarray(stats.privileged_std), np.asarray(stats.privileged_mean)
+    truth = np.asarray(batch["aux_privileged"]) * std + mean
+    err = np.linalg.norm((np.asarray(read) * std + mean - truth)[:, :3], axis=-1)
+    state = np.asarray(batch["fast"]["state"]) * np.asarray(stats.state_std) + np.asarray(stats.state_mean)
+    dist = np.linalg.norm(state[:, RIGHT_POS] - truth[:, :3], axis=-1)
+    open_grip = state[:, RIGHT_GRIP] < 0.5
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (dist >= lo) & (dist < hi)
+        rows.append({"from_mm": 1000 * lo, "to_mm": 1000 * hi, "frames": int(m.sum()),
+                     "object_mm": float(1000 * err[m].mean()) if m.any() else None,
+                     "open_frames": int((m & open_grip).sum()),
+                     "open_object_mm": float(1000 * err[m & open_grip].mean()) if (m & open_grip).any() else None})
+    return rows
+
+
 def _measure(params, batch, key, cfg, stats, cameras=None):
     slow, fast = batch["slow"], batch["fast"]
     rolled = jnp.roll(slow["images"], 1, axis=0)  # [B, C, H, W, 3]
@@ -118,6 +147,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--per-camera", action="store_true",
                    help="also swap each camera alone (envs_mjx.scene.CAMERA_NAMES order): which view moves the actions")
+    p.add_argument("--probe-by-distance", action="store_true",
+                   help="the probe's object error binned by the right gripper's distance to the object (one-arm tasks)")
     a = p.parse_args(argv)
     lp = load_policy(a.model)
     ds = DemoDataset(a.demos, tasks=a.tasks or lp.meta["extra"].get("tasks"),
@@ -131,6 +162,8 @@ def main(argv=None) -> int:
             name = CAMERA_NAMES[k] if k < len(CAMERA_NAMES) else str(k)
             one = image_sensitivity(lp.params, batch, jax.random.PRNGKey(a.seed), lp.cfg, lp.stats, cameras=(k,))
             out[f"camera_{name}"] = {key: one[key] for key in ("image_mm", "cache_change", "image_change")}
+    if a.probe_by_distance:
+        out["probe_object_by_distance"] = probe_error_by_distance(lp.params, batch, lp.cfg, lp.stats)
     out.update(model=a.model, demos=a.demos, frames=a.frames, step=lp.meta.get("step"))
     print(json.dumps(out, indent=1))
     if a.json:
