@@ -169,6 +169,15 @@ class Env:
         "privileged": self.privileged(m, d, params),
     }
 
+  def posed_observation(self, state: State, pose, key) -> dict:
+    """The observation of `state`'s scene with both grippers' pose joints set to `pose` [2, 6] (x, y, z, roll,
+    pitch, yaw per arm) and nothing simulated: kinematics and a render, for grounding scenes of the approach
+    (`envs_mjx.scenes --along approach`). Objects stay where they are; a gripper placed into one is not pushed out."""
+    m = self.spec.apply(self.h, self.mx, state.params)
+    qpos = state.data.qpos.at[self._pose_joints].set(jnp.asarray(pose, jnp.float32).reshape(-1))
+    d = mjx.forward(m, state.data.replace(qpos=qpos))
+    return self.observe(key, m, d, state.params)
+
   # ---- reset / step -----------------------------------------------------------------------
   def reset(self, key) -> State:
     """A new episode: sample the task's parameters, place objects, grippers at home."""

@@ -10,8 +10,14 @@ stream (the VLM stand-in): which object the instruction names and where it is, a
 (uniform in [0, horizon)): arms moved, objects carried, as in the demos' own frames, at the cost of a whole episode
 of physics per scene (a demo's cost, but one frame kept).
 
+`--along approach` takes the reset scene with each reaching gripper placed near its target, as on the way down
+(`approach_pose`: APPROACH_XY m either way in x and y, APPROACH_Z above it, the one-arm tasks' grasp yaw; no
+physics, one render): the views a wrist camera has in the last centimetres of a reach, which reset scenes never
+show and which are 9% of a demo's frames, and where the shipped checkpoint's probe reads the object worst
+(docs/results.md). One-arm tasks move the right gripper, bimanual ones both.
+
     python -m envs_mjx.scenes --task NAME|all --scenes N --seed S --out DIR [--chunk 256] [--image-size 32]
-                              [--along reset|trajectory] [--horizon 200]
+                              [--along reset|trajectory|approach] [--horizon 200]
 
 Writes DIR/<task>.npz: images uint8 [N, 3, H, W, 3], instruction int32 [N, 16], privileged float32 [N, 8],
 state float32 [N, 14]; DIR/manifest.json names the tasks, counts, seed and image size.
@@ -28,7 +34,10 @@ import numpy as np
 FIELDS = ("images", "instruction", "privileged", "state")
 
 
-ALONG = ("reset", "trajectory")
+ALONG = ("reset", "trajectory", "approach")
+APPROACH_XY = 0.04  # m: the placed gripper's horizontal offset from its target, uniform in [-0.04, 0.04] per axis
+APPROACH_Z = (0.02, 0.12)  # m: its height above the target, uniform
+APPROACH_YAW = 0.3  # rad: its yaw's spread about the grasp yaw (one-arm tasks) or the home yaw (bimanual)
 
 
 def scene_key(seed: int, task: str, i):
@@ -39,10 +48,32 @@ def scene_key(seed: int, task: str, i):
   return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), tasks_lib.task_id(task)), i)
 
 
+def approach_pose(home, privileged, two_arms: bool, key):
+  """Pose joints `[2, 6]` of grippers near their targets: `home [2, 6]` (the reset pose) with each reaching arm's
+  x, y, z set to its target (`privileged`: envs_mjx.task's one-arm or two-arm layout) plus a random offset, and its
+  yaw to the grasp yaw (one-arm) or home (bimanual) plus a little noise. One-arm tasks reach with the right arm."""
+  import jax
+  import jax.numpy as jnp
+
+  kxy, kz, kyaw = jax.random.split(key, 3)
+  if two_arms:
+    targets, move = jnp.stack([privileged[0:3], privileged[3:6]]), jnp.array([True, True])
+    yaw = home[:, 5]
+  else:
+    targets, move = jnp.stack([home[0, :3], privileged[0:3]]), jnp.array([False, True])
+    yaw = home[:, 5].at[1].set(jnp.arctan2(privileged[4], privileged[3]))
+  offset = jnp.concatenate([jax.random.uniform(kxy, (2, 2), minval=-APPROACH_XY, maxval=APPROACH_XY),
+                            jax.random.uniform(kz, (2, 1), minval=APPROACH_Z[0], maxval=APPROACH_Z[1])], -1)
+  yaw = yaw + jax.random.uniform(kyaw, (2,), minval=-APPROACH_YAW, maxval=APPROACH_YAW)
+  placed = home.at[:, :3].set(targets + offset).at[:, 5].set(yaw)
+  return jnp.where(move[:, None], placed, home)
+
+
 def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int = 256,
                   progress: bool = True, along: str = "reset", horizon: int = 200) -> dict:
-  """The observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time: at reset, or
-  (`along="trajectory"`) at a random step in [0, horizon) of the scripted episode from that reset."""
+  """The observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time: at reset,
+  (`along="trajectory"`) at a random step in [0, horizon) of the scripted episode from that reset, or
+  (`along="approach"`) at reset with the reaching grippers placed near their targets (`approach_pose`)."""
   import jax
   from tqdm import tqdm
 
@@ -62,6 +93,11 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
     key = scene_key(seed, task, i)
     if along == "reset":
       return fields(env.reset(key).obs)
+    if along == "approach":
+      state = env.reset(key)
+      home = state.obs["state"].reshape(2, 7)[:, :6]
+      pose = approach_pose(home, state.obs["privileged"], "left_grasp" in env.stage_names, jax.random.fold_in(key, 2))
+      return fields(env.posed_observation(state, pose, jax.random.fold_in(key, 3)))
     # the reset key is demo i's; the time comes from a key of its own, so the layout matches the reset scene
     t = jax.random.randint(jax.random.fold_in(key, 1), (), 0, horizon)
     _, frames = episode(env, key, record=lambda state, action: fields(state.obs), horizon=horizon)  # [T, ...]
@@ -153,7 +189,8 @@ def main(argv=None) -> int:
   p.add_argument("--chunk", type=int, default=256)
   p.add_argument("--image-size", type=int, default=32)
   p.add_argument("--along", choices=ALONG, default="reset",
-                 help="reset: the first frame; trajectory: a random step of the scripted episode")
+                 help="reset: the first frame; trajectory: a random step of the scripted episode; approach: the "
+                      "reset scene with the reaching grippers placed near their targets")
   p.add_argument("--horizon", type=int, default=200, help="--along trajectory: steps the scene time is drawn from")
   a = p.parse_args(argv)
   tasks = envs_mjx.tasks() if a.task == "all" else [a.task]

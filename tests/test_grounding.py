@@ -167,6 +167,61 @@ def test_trajectory_scenes_are_the_scripted_episode_at_a_random_step(monkeypatch
         render_scenes("stamp", 2, seed=3, along="middle")
 
 
+def test_approach_pose_places_the_reaching_grippers_near_their_targets():
+    import jax.numpy as jnp
+
+    from envs_mjx.scenes import APPROACH_XY, APPROACH_YAW, APPROACH_Z, approach_pose
+    home = jnp.asarray(np.arange(12, dtype=np.float32).reshape(2, 6) / 10)
+    yaw = 0.7
+    one = jnp.asarray([0.1, -0.2, 0.05, np.cos(yaw), np.sin(yaw), 0.3, 0.3, 0.0], jnp.float32)
+    two = jnp.asarray([0.1, -0.2, 0.05, -0.1, 0.25, 0.08, 0.0, 0.0], jnp.float32)
+    for i in range(20):
+        key = jax.random.PRNGKey(i)
+        p = np.asarray(approach_pose(home, one, False, key))
+        np.testing.assert_array_equal(p[0], home[0])  # one-arm tasks: the left arm stays home
+        d = p[1, :3] - np.asarray(one[:3])
+        assert np.all(np.abs(d[:2]) <= APPROACH_XY + 1e-6) and APPROACH_Z[0] - 1e-6 <= d[2] <= APPROACH_Z[1] + 1e-6
+        assert abs(p[1, 5] - yaw) <= APPROACH_YAW + 1e-6
+        np.testing.assert_array_equal(p[1, 3:5], home[1, 3:5])  # roll and pitch as at home
+        q = np.asarray(approach_pose(home, two, True, key))
+        for arm, target in ((0, two[0:3]), (1, two[3:6])):
+            d = q[arm, :3] - np.asarray(target)
+            assert np.all(np.abs(d[:2]) <= APPROACH_XY + 1e-6) and APPROACH_Z[0] - 1e-6 <= d[2] <= APPROACH_Z[1] + 1e-6
+            assert abs(q[arm, 5] - home[arm, 5]) <= APPROACH_YAW + 1e-6
+    a, b = (np.asarray(approach_pose(home, one, False, jax.random.PRNGKey(k))) for k in (0, 1))
+    assert not np.allclose(a, b)
+
+
+def test_approach_scenes_observe_the_reset_scene_with_the_grippers_placed(monkeypatch):
+    """`along="approach"`: the observation is the env's `posed_observation` of reset i at `approach_pose`'s pose."""
+    import types
+    import typing
+
+    import jax.numpy as jnp
+
+    import envs_mjx
+    from envs_mjx.scenes import approach_pose, render_scenes, scene_key
+
+    class State(typing.NamedTuple):
+        obs: dict
+
+    def reset(key):
+        v = jax.random.uniform(key, (8,))
+        return State({"images": jnp.zeros((3, 4, 4, 3)), "instruction": jnp.zeros(16, jnp.int32), "privileged": v,
+                      "state": jnp.zeros(14)})
+
+    def posed_observation(state, pose, key):  # writes the pose it was given into the state
+        return {**state.obs, "state": jnp.concatenate([pose.reshape(-1), jnp.zeros(2)])}
+
+    env = types.SimpleNamespace(reset=reset, posed_observation=posed_observation, stage_names=("grasp", "place"))
+    monkeypatch.setattr(envs_mjx, "make", lambda task, image_size: env)
+    got = render_scenes("pick_place", 3, seed=4, image_size=4, chunk=2, progress=False, along="approach")
+    for i in range(3):
+        key = scene_key(4, "pick_place", i)
+        want = approach_pose(jnp.zeros((2, 6)), reset(key).obs["privileged"], False, jax.random.fold_in(key, 2))
+        np.testing.assert_allclose(got["state"][i, :12], np.asarray(want).reshape(-1), rtol=1e-6, atol=1e-7)
+
+
 def test_merge_scenes_points_at_the_task_files(tmp_path):
     from envs_mjx.scenes import is_scenes, load_scenes, merge_scenes
     a = _fake_scenes(str(tmp_path / "a"), tasks=("stamp",), seed=1)
