@@ -14,10 +14,11 @@ of physics per scene (a demo's cost, but one frame kept).
 (`approach_pose`: APPROACH_XY m either way in x and y, APPROACH_Z above it, the one-arm tasks' grasp yaw; no
 physics, one render): the views a wrist camera has in the last centimetres of a reach, which reset scenes never
 show and which are 9% of a demo's frames, and where the shipped checkpoint's probe reads the object worst
-(docs/results.md). One-arm tasks move the right gripper, bimanual ones both.
+(docs/results.md). One-arm tasks move the right gripper, bimanual ones both. `--along mixed`: even scenes at reset,
+odd ones of the approach (one folder, one file per task: the grounding data of both kinds).
 
     python -m envs_mjx.scenes --task NAME|all --scenes N --seed S --out DIR [--chunk 256] [--image-size 32]
-                              [--along reset|trajectory|approach] [--horizon 200]
+                              [--along reset|trajectory|approach|mixed] [--horizon 200]
 
 Writes DIR/<task>.npz: images uint8 [N, 3, H, W, 3], instruction int32 [N, 16], privileged float32 [N, 8],
 state float32 [N, 14]; DIR/manifest.json names the tasks, counts, seed and image size.
@@ -34,7 +35,7 @@ import numpy as np
 FIELDS = ("images", "instruction", "privileged", "state")
 
 
-ALONG = ("reset", "trajectory", "approach")
+ALONG = ("reset", "trajectory", "approach", "mixed")
 APPROACH_XY = 0.04  # m: the placed gripper's horizontal offset from its target, uniform in [-0.04, 0.04] per axis
 APPROACH_Z = (0.02, 0.12)  # m: its height above the target, uniform
 APPROACH_YAW = 0.3  # rad: its yaw's spread about the grasp yaw (one-arm tasks) or the home yaw (bimanual)
@@ -73,8 +74,10 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
                   progress: bool = True, along: str = "reset", horizon: int = 200) -> dict:
   """The observations of `n` episodes of `task` (numpy, images as uint8), `chunk` envs at a time: at reset,
   (`along="trajectory"`) at a random step in [0, horizon) of the scripted episode from that reset, or
-  (`along="approach"`) at reset with the reaching grippers placed near their targets (`approach_pose`)."""
+  (`along="approach"`) at reset with the reaching grippers placed near their targets (`approach_pose`), or
+  (`along="mixed"`) at reset for even i and of the approach for odd i."""
   import jax
+  import jax.numpy as jnp
   from tqdm import tqdm
 
   import envs_mjx
@@ -93,11 +96,14 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
     key = scene_key(seed, task, i)
     if along == "reset":
       return fields(env.reset(key).obs)
-    if along == "approach":
+    if along in ("approach", "mixed"):
       state = env.reset(key)
       home = state.obs["state"].reshape(2, 7)[:, :6]
       pose = approach_pose(home, state.obs["privileged"], "left_grasp" in env.stage_names, jax.random.fold_in(key, 2))
-      return fields(env.posed_observation(state, pose, jax.random.fold_in(key, 3)))
+      placed = fields(env.posed_observation(state, pose, jax.random.fold_in(key, 3)))
+      if along == "approach":
+        return placed
+      return jax.tree.map(lambda a, r: jnp.where(i % 2 == 1, a, r), placed, fields(state.obs))  # odd: approach
     # the reset key is demo i's; the time comes from a key of its own, so the layout matches the reset scene
     t = jax.random.randint(jax.random.fold_in(key, 1), (), 0, horizon)
     _, frames = episode(env, key, record=lambda state, action: fields(state.obs), horizon=horizon)  # [T, ...]
@@ -190,7 +196,7 @@ def main(argv=None) -> int:
   p.add_argument("--image-size", type=int, default=32)
   p.add_argument("--along", choices=ALONG, default="reset",
                  help="reset: the first frame; trajectory: a random step of the scripted episode; approach: the "
-                      "reset scene with the reaching grippers placed near their targets")
+                      "reset scene with the reaching grippers placed near their targets; mixed: even scenes reset, odd approach")
   p.add_argument("--horizon", type=int, default=200, help="--along trajectory: steps the scene time is drawn from")
   a = p.parse_args(argv)
   tasks = envs_mjx.tasks() if a.task == "all" else [a.task]

@@ -14,6 +14,8 @@
 #          may take)
 #   dart   the recipe on DART demos (envs_mjx/dart.py: a smooth random offset of DART_SIGMA = 0.01 m std on each arm's
 #          executed position, the oracle's clean command recorded; RUN/demosdart, made only when dart is in ROWS)
+#   approach the recipe co-trained on grounding scenes half at reset, half of the approach (envs_mjx.scenes --along
+#          mixed: the reaching gripper placed near its target; RUN/scenesmixed, made only when approach is in ROWS)
 #   kp     --set keypoints=16                  (16 spatial-softmax keypoints per camera added to its tokens)
 #   px64   --set image_size=64 patch_size=16   (64 px cameras, patch 16: the same 16 tokens per camera as 32 px / 8;
 #          trained on demos and scenes of its own rendered at 64 px, RUN/demos64 and RUN/scenes64, made only when
@@ -38,7 +40,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
 row_args() {
   case "$1" in
-    base|dart) echo "" ;;
+    base|dart|approach) echo "" ;;
     conv) echo "--set vision_stem=conv" ;;
     shift) echo "--aug-shift 2" ;;
     noema) echo "--ema 0" ;;
@@ -56,6 +58,8 @@ sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / s
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
 demos_of() { [ "$1" = dart ] && echo "$RUN/demosdart" || echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
 DART=""; case " $ROWS " in *" dart "*) DART=1 ;; esac
+scenes_of() { [ "$1" = approach ] && echo "$RUN/scenesmixed" || echo "$RUN/scenes$(sfx "$(px_of "$1")")"; }  # its scenes
+MIXED=""; case " $ROWS " in *" approach "*) MIXED=1 ;; esac
 if [ -z "${EVAL_ONLY:-}" ]; then
 for px in $SIZES; do s=$(sfx "$px"); for t in $TRAIN_TASKS; do
   [ -f "$RUN/demos${s}_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
@@ -67,7 +71,12 @@ if [ -n "$DART" ]; then for t in $TRAIN_TASKS; do
   [ -f "$RUN/demosdart_$t/manifest.json" ] || python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
     --horizon 200 --chunk "${DEMOS:-256}" --action-noise "${DART_SIGMA:-0.01}" --out "$RUN/demosdart_$t" > "$RUN/gendart_$t.log" 2>&1 &
 done; fi
+if [ -n "$MIXED" ]; then for t in $TRAIN_TASKS; do
+  [ -f "$RUN/scenesmixed_$t/manifest.json" ] || python -m envs_mjx.scenes --task "$t" --scenes "${SCENES:-8192}" --seed 1000 \
+    --chunk 1024 --along mixed --out "$RUN/scenesmixed_$t" > "$RUN/scenesmixed_$t.log" 2>&1 &
+done; fi
 wait; stamp demos
+[ -z "$MIXED" ] || python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenesmixed_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenesmixed')"
 [ -z "$DART" ] || python -c "from train.demos import merge; merge([f'$RUN/demosdart_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demosdart')"
 for px in $SIZES; do s=$(sfx "$px")
   python -c "from train.demos import merge; merge([f'$RUN/demos${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos$s')"
@@ -80,7 +89,7 @@ for r in $ROWS; do
   # shellcheck disable=SC2046
   python -m train.main pretrain --run "$RUN/row_$r" --demos "$(demos_of "$r")" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
     --batch "${BATCH:-128}" --ckpt-every "${STEPS:-16000}" --max-minutes "$(python -c "print(max($LEFT, 30) / 60)")" \
-    --scenes "$RUN/scenes$(sfx "$(px_of "$r")")" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
+    --scenes "$(scenes_of "$r")" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
 done
 wait; stamp pretrain
 for r in $ROWS; do

@@ -220,6 +220,10 @@ def test_approach_scenes_observe_the_reset_scene_with_the_grippers_placed(monkey
         key = scene_key(4, "pick_place", i)
         want = approach_pose(jnp.zeros((2, 6)), reset(key).obs["privileged"], False, jax.random.fold_in(key, 2))
         np.testing.assert_allclose(got["state"][i, :12], np.asarray(want).reshape(-1), rtol=1e-6, atol=1e-7)
+    mixed = render_scenes("pick_place", 3, seed=4, image_size=4, chunk=2, progress=False, along="mixed")
+    np.testing.assert_array_equal(mixed["state"][[0, 2]], 0.0)  # even scenes: the reset's own state
+    np.testing.assert_array_equal(mixed["state"][1], got["state"][1])  # odd ones: the approach's
+    np.testing.assert_array_equal(mixed["privileged"], got["privileged"])
 
 
 def test_merge_scenes_points_at_the_task_files(tmp_path):
