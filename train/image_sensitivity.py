@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx.env import GRIP_DIMS
 from train import policy
 from train.normalization import NormStats
 
@@ -51,17 +52,22 @@ def _pos_mm(delta_norm: jax.Array, stats: NormStats) -> jax.Array:
     return 1000.0 * jnp.mean(jnp.linalg.norm(d, axis=-1))
 
 
-def probe_errors_mm(params, slow: dict, target: jax.Array, cfg, std) -> dict:
-    """The privileged probe's readout of the slow tokens of `slow` against the normalized `target` `[B, P]`, in mm
-    (`std`: the privileged stats' std): `object_mm` over the object's xyz, `goal_mm` over the goal's xy."""
+def probe_error(params, slow: dict, target: jax.Array, cfg, std) -> jax.Array:
+    """The privileged probe's readout of the slow tokens of `slow` minus the normalized `target` `[B, P]`, in the
+    target's units (metres for positions; `std`: the privileged stats' std) `[B, P]`."""
     tokens, mask = policy.model.slow_tokens(params["slow"], slow, cfg)
-    err = (policy.model.privileged_probe(params["privileged_probe"], tokens, mask) - target) * jnp.asarray(std)
+    return (policy.model.privileged_probe(params["privileged_probe"], tokens, mask) - target) * jnp.asarray(std)
+
+
+def probe_errors_mm(params, slow: dict, target: jax.Array, cfg, std) -> dict:
+    """`probe_error` in mm, averaged over the frames: `object_mm` over the object's xyz, `goal_mm` over the goal's xy."""
+    err = probe_error(params, slow, target, cfg, std)
     return {"object_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, :3], axis=-1)),
             "goal_mm": 1000.0 * jnp.mean(jnp.linalg.norm(err[:, 5:7], axis=-1))}
 
 
-RIGHT_POS = slice(7, 10)  # the right gripper's x, y, z in the 14-D state
-RIGHT_GRIP = 13  # its grip (1 = closed)
+RIGHT_POS = POS_DIMS[3:]  # the right gripper's x, y, z in the 14-D state
+RIGHT_GRIP = GRIP_DIMS[1]  # its grip (1 = closed)
 
 
 def probe_error_by_distance(params, batch: dict, cfg, stats: NormStats, edges=(0.0, 0.03, 0.06, 0.1, 0.2, 10.0)) -> list:
@@ -71,11 +77,9 @@ def probe_error_by_distance(params, batch: dict, cfg, stats: NormStats, edges=(0
     many times the head camera's scale) shows falling errors towards the first bin; the policy could then correct
     its approach on the way down. Rows `{"from_mm", "to_mm", "frames", "object_mm", "open_frames", "open_object_mm"}`
     (means over the bin's frames; `open_*`: only frames whose right gripper is open, the approach, not the hold)."""
-    tokens, mask = policy.model.slow_tokens(params["slow"], batch["slow"], cfg)
-    read = policy.model.privileged_probe(params["privileged_probe"], tokens, mask)
-    std, mean = np.asarray(stats.privileged_std), np.asarray(stats.privileged_mean)
-    truth = np.asarray(batch["aux_privileged"]) * std + mean
-    err = np.linalg.norm((np.asarray(read) * std + mean - truth)[:, :3], axis=-1)
+    target = batch["aux_privileged"]
+    err = np.linalg.norm(np.asarray(probe_error(params, batch["slow"], target, cfg, stats.privileged_std))[:, :3], axis=-1)
+    truth = np.asarray(target) * np.asarray(stats.privileged_std) + np.asarray(stats.privileged_mean)
     state = np.asarray(batch["fast"]["state"]) * np.asarray(stats.state_std) + np.asarray(stats.state_mean)
     dist = np.linalg.norm(state[:, RIGHT_POS] - truth[:, :3], axis=-1)
     open_grip = state[:, RIGHT_GRIP] < 0.5
