@@ -190,6 +190,7 @@ def run(args):
 
     from atvla_jax import config, observations, policy
     from atvla_jax.bench.timing import measure_bandwidth, peak_memory, percentiles, random_obs, time_calls, tree_bytes
+    from atvla_jax.bench import trace_summary
     from atvla_jax.bench.trace_summary import format_summary
     from atvla_jax.flow_matching import sampler_steps
     from atvla_jax.serving_params import serving_params
@@ -254,7 +255,7 @@ def run(args):
             sets = [(p, c, f, k) for c, f, k in zip(cs, fast_in, keys)]
             row.update(percentiles(time_calls(compiled, sets, args.warmup, args.iters)))
             if args.profile:
-                row["profile"] = profile_calls(compiled, sets, args.profile)
+                row["profile"] = trace_summary.profile_calls(compiled, sets, args.profile)
         except Exception as e:  # a variant this backend can't build is reported, not fatal
             row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
         rows.append(row)
@@ -296,23 +297,6 @@ def run(args):
     print(f"bytes floor ({cfg.flow_steps} steps): {floor_ms:.3f} ms at {bandwidth / 1e9:.0f} GB/s")
     print(f"json: {path}")
     return result
-
-
-def profile_calls(compiled, sets, calls: int) -> dict:
-    """Trace `calls` calls of `compiled` (rotating over `sets`) and summarise the device kernels."""
-    import jax
-
-    from atvla_jax.bench.trace_summary import record, summarize
-
-    def run():
-        for i in range(calls):
-            jax.block_until_ready(compiled(*sets[i % len(sets)]))
-    try:
-        summary = record(run, lambda path: summarize(path, calls))
-        summary.pop("trace")
-        return summary
-    except Exception as e:  # the profile is extra: a backend without a tracer still gets its timings
-        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
 
 
 def write_hlo(folder: str, variant: str, text: str) -> str:

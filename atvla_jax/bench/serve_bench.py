@@ -30,8 +30,8 @@ import platform
 import sys
 import time
 
-from atvla_jax.bench.timing import (measure_bandwidth, measure_matmul_rate, peak_memory, percentiles, program_flops,
-                                    random_obs, time_calls, tree_bytes)
+from atvla_jax.bench.timing import (measure_bandwidth, measure_matmul_rate, peak_memory, percentiles, program_dot_flops,
+                                    program_flops, random_obs, time_calls, tree_bytes)
 from atvla_jax.config import (CACHE_LAYOUTS, EXPERT_ATTENTIONS, EXPERT_DENSES, EXPERT_WEIGHTS, LEGACY_COMPUTE, Compute,
                               legacy_compute_value)
 
@@ -63,6 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--cache-layout", default="token_major", choices=CACHE_LAYOUTS,
                    help="Compute.cache_layout: head_major = the slow stream lays the SlowCache out as the einsum "
                         "attention reads it, once, instead of every fast-stream call (issue 16)")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="also trace N calls of the slow and of the fast stream with jax.profiler and summarise their "
+                        "kernels (bench.trace_summary; 0: off)")
     return p.parse_args(argv)
 
 
@@ -149,6 +152,14 @@ def run(args):
         print(f"[serve_bench] {k:5s} p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f}  p99 {v['p99_ms']:.3f}  "
               f"min {v['min_ms']:.3f}  cpu/call {v['cpu_ms_per_call']:.3f}", flush=True)
     memory = peak_memory(device)
+    profile = {}
+    if args.profile:  # where each stream's device time goes (kernels per call, busy time, the top kernels)
+        from atvla_jax.bench.trace_summary import format_summary, profile_calls
+        profile = {"slow": profile_calls(slow_fn, [(s,) for s in slow_in], args.profile),
+                   "fast": profile_calls(fast_fn, list(zip(caches, fast_in, keys)), args.profile)}
+        for k, v in profile.items():
+            print(f"[serve_bench] {k} profile:\n" + (format_summary(v) if "error" not in v else f"  error: {v['error']}"),
+                  flush=True)
 
     # floors from rates measured now, on this device
     bandwidth = measure_bandwidth(args.device)
@@ -161,14 +172,15 @@ def run(args):
     bytes_read["apply"] = bytes_read["slow"] + bytes_read["fast"]
     # straight-line code, so XLA counts every step; jnp ops, whose FLOPs XLA can count (not Pallas')
     unrolled = dataclasses.replace(compute, unroll_steps=True, expert_dense="jnp")
-    flops = {
-        "slow": program_flops(policy.slow_stream_jit, params, slow_in[0], cfg=cfg, compute=compute),
-        "fast": program_flops(policy.fast_stream_jit, params, caches[0], fast_in[0], keys[0], cfg=cfg,
-                              compute=unrolled),
-    }
-    flops["apply"] = flops["slow"] + flops["fast"]
-    floors = {k: {"bytes": bytes_read[k], "flops": flops[k], "bytes_floor_ms": bytes_read[k] / bandwidth * 1e3,
-                  "flops_floor_ms": flops[k] / matmul_rate * 1e3} for k in latency}
+    programs = {"slow": (policy.slow_stream_jit, (params, slow_in[0]), compute),
+                "fast": (policy.fast_stream_jit, (params, caches[0], fast_in[0], keys[0]), unrolled)}
+    # the floors count matmul FLOPs on the lowered program (XLA:GPU's cost analysis gave go1's slow stream 0.41 of its
+    # 3.12 TFLOP on JAX 0.11.2, timing.dot_flops); XLA's own count is kept beside it
+    flops = {k: program_dot_flops(f, *a, cfg=cfg, compute=c) for k, (f, a, c) in programs.items()}
+    xla_flops = {k: program_flops(f, *a, cfg=cfg, compute=c) for k, (f, a, c) in programs.items()}
+    flops["apply"], xla_flops["apply"] = flops["slow"] + flops["fast"], xla_flops["slow"] + xla_flops["fast"]
+    floors = {k: {"bytes": bytes_read[k], "flops": flops[k], "xla_flops": xla_flops[k],
+                  "bytes_floor_ms": bytes_read[k] / bandwidth * 1e3, "flops_floor_ms": flops[k] / matmul_rate * 1e3} for k in latency}
     for k, f in floors.items():
         f["floor_ms"] = max(v for v in (f["bytes_floor_ms"], f["flops_floor_ms"]) if v == v)  # skip NaN
         f["bytes_floor_fraction"] = f["bytes_floor_ms"] / latency[k]["p50_ms"]  # of the bytes floor, reached at p50
@@ -182,6 +194,7 @@ def run(args):
         "param_counts": counts, "init_s": init_s, "compile_s": compile_s, "latency": latency,
         "peak_memory": memory, "measured": {"read_bandwidth_GBps": bandwidth / 1e9, "matmul_TFLOPs": matmul_rate / 1e12},
         "slow_cache_bytes": cache_bytes, "floors": floors, "config_fields": dataclasses.asdict(cfg),
+        **({"profile": profile} if profile else {}),
     }
     path = args.json or f"serve_bench_{cfg.name}_{args.device}.json"
     with open(path, "w") as fh:

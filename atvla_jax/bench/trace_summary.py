@@ -138,3 +138,18 @@ def format_summary(s: dict) -> str:
     lines += [f"    {k['ms_per_call']:8.3f} ms {k['per_call']:6.0f}x {k['mean_us']:7.1f} us  {k['name'][:70]}"
               for k in s["top_kernels"][:8]]
     return "\n".join(lines)
+
+
+def profile_calls(compiled, sets, calls: int) -> dict:
+    """Trace `calls` calls of `compiled` (rotating over `sets`) and summarise the device kernels."""
+    import jax
+
+    def run():
+        for i in range(calls):
+            jax.block_until_ready(compiled(*sets[i % len(sets)]))
+    try:
+        summary = record(run, lambda path: summarize(path, calls))
+        summary.pop("trace")
+        return summary
+    except Exception as e:  # the profile is extra: a backend without a tracer still gets its timings
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
