@@ -23,6 +23,7 @@ DTYPES = ("float32", "bfloat16")
 # "dot_product" (one `jax.nn.dot_product_attention` call, XLA's implementation), "cudnn" (the same call on
 # cuDNN's fused kernel; GPU) or "pallas" (`kernels.attention`: one Pallas kernel, online softmax; serving).
 EXPERT_ATTENTIONS = ("einsum", "dot_product", "cudnn", "pallas")
+SLOW_ATTENTIONS = ("einsum", "dot_product", "cudnn")  # the slow stream's self-attention (`attention.attend_tokens`)
 # The action expert's dense sub-layers: "jnp" (jnp ops, compiled by XLA) or "pallas" (`kernels.dense`:
 # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only).
 EXPERT_DENSES = ("jnp", "pallas")
@@ -252,12 +253,14 @@ class Compute:
     # statistics, one cast) feeding each matmul (`dit_block.FUSED_DENSE`)
     expert_weights: str = "float"  # the expert blocks' dense weights: one of EXPERT_WEIGHTS
     cache_layout: str = "token_major"  # the SlowCache's layout: one of CACHE_LAYOUTS
+    slow_attention: str = "einsum"  # the slow stream's self-attention (vision tower and backbone): SLOW_ATTENTIONS;
+    # "cudnn" is the fused (flash) kernel on the GPU, no [T, T] logits in memory (issue 16)
 
     def __post_init__(self):
         _check_field_types(self)
         for name, allowed in (("dtype", DTYPES), ("expert_attention", EXPERT_ATTENTIONS),
                               ("expert_dense", EXPERT_DENSES), ("expert_weights", EXPERT_WEIGHTS),
-                              ("cache_layout", CACHE_LAYOUTS)):
+                              ("cache_layout", CACHE_LAYOUTS), ("slow_attention", SLOW_ATTENTIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {allowed}")
         if self.cache_layout == "head_major" and self.expert_attention != "einsum":

@@ -43,7 +43,7 @@ def slow_tokens(params: dict, obs_slow: dict, cfg: Config, extra_tokens: jax.Arr
         x = jnp.concatenate([x, extra_tokens.astype(x.dtype)], axis=1)
         mask = jnp.concatenate([mask, jnp.ones(extra_tokens.shape[:2], bool)], axis=1)
     with jax.named_scope("backbone"):
-        x = transformer_stack(params["backbone"], x, mask, cfg.slow_kv_heads)
+        x = transformer_stack(params["backbone"], x, mask, cfg.slow_kv_heads, compute.slow_attention)
     return layer_norm(params["norm"], x), mask
 
 

@@ -21,9 +21,10 @@ def init_transformer_block(key, width: int, heads: int, kv_heads: int, head_dim:
     }
 
 
-def transformer_block(params: dict, x: jax.Array, mask: jax.Array | None, kv_heads: int) -> jax.Array:
-    """`x [B, T, M]`, `mask [B, T]` (valid keys) -> `[B, T, M]`."""
-    x = x + self_attention(params["attn"], layer_norm(params["attn_norm"], x), kv_heads, mask)
+def transformer_block(params: dict, x: jax.Array, mask: jax.Array | None, kv_heads: int,
+                      attention: str = "einsum") -> jax.Array:
+    """`x [B, T, M]`, `mask [B, T]` (valid keys) -> `[B, T, M]` (attention: `config.SLOW_ATTENTIONS`)."""
+    x = x + self_attention(params["attn"], layer_norm(params["attn_norm"], x), kv_heads, mask, impl=attention)
     return x + mlp(params["mlp"], layer_norm(params["mlp_norm"], x))
 
 
@@ -33,9 +34,10 @@ def init_transformer_stack(key, n_layers: int, width: int, heads: int, kv_heads:
     return [init_transformer_block(k, width, heads, kv_heads, head_dim, mlp_ratio) for k in keys]
 
 
-def transformer_stack(blocks: list, x: jax.Array, mask: jax.Array | None, kv_heads: int) -> jax.Array:
+def transformer_stack(blocks: list, x: jax.Array, mask: jax.Array | None, kv_heads: int,
+                      attention: str = "einsum") -> jax.Array:
     """Run the blocks in order over `x [B, T, M]`."""
     for block in blocks:
         with jax.named_scope("transformer_block"):
-            x = transformer_block(block, x, mask, kv_heads)
+            x = transformer_block(block, x, mask, kv_heads, attention)
     return x

@@ -78,7 +78,7 @@ def vision_encoder(params: dict, images: jax.Array, cfg: Config, *, compute: Com
         x = x + dense(params["keypoint_embed"], kp.reshape(b, c, 2 * cfg.keypoints).astype(dtype))[:, :, None, :]
     if cfg.vit_layers:
         n, d = x.shape[2:]
-        x = transformer_stack(params["vit"], x.reshape(b * c, n, d), None, cfg.vit_heads)
+        x = transformer_stack(params["vit"], x.reshape(b * c, n, d), None, cfg.vit_heads, compute.slow_attention)
         x = mlp(params["projector"], layer_norm(params["vit_norm"], x)).reshape(b, c, n, cfg.slow_width)
     x = x + params["camera"].astype(dtype)[None, :, None, :]
     return x.reshape(b, c * cfg.tokens_per_camera, cfg.slow_width)

@@ -235,6 +235,21 @@ def test_dot_product_attention_gives_the_same_actions_as_ours(gated):
         Compute(expert_attention="flash")
 
 
+def test_slow_attention_dot_product_gives_the_same_slow_cache():
+    """slow_attention="dot_product" (jax.nn.dot_product_attention, the call "cudnn" makes on GPU) == "einsum", in the
+    vision tower (no mask) and the backbone (padded text masked)."""
+    cfg = dataclasses.replace(TINY, variant="Ex3", vit_layers=1, vit_width=32, vit_heads=2)
+    params = policy.init(jax.random.key(3), cfg)
+    obs = make_obs(23, cfg)
+    a = policy.slow_stream(params, obs, cfg)
+    b = policy.slow_stream(params, obs, cfg, compute=Compute(slow_attention="dot_product"))
+    for x, y in ((a.keys, b.keys), (a.values, b.values)):
+        assert float(jnp.max(jnp.abs(x - y))) <= 1e-5 * max(1.0, float(jnp.max(jnp.abs(x))))
+    np.testing.assert_array_equal(a.mask, b.mask)
+    with pytest.raises(ValueError, match="slow_attention"):
+        Compute(slow_attention="pallas")
+
+
 @pytest.mark.parametrize("dense,attention", [("pallas", "einsum"), ("pallas", "dot_product"), ("pallas", "pallas"),
                                              ("jnp", "pallas")])
 def test_pallas_kernels_give_the_same_actions(gated, dense, attention):

@@ -32,8 +32,8 @@ import time
 
 from atvla_jax.bench.timing import (measure_bandwidth, measure_matmul_rate, peak_memory, percentiles, program_dot_flops,
                                     program_flops, random_obs, time_calls, tree_bytes)
-from atvla_jax.config import (CACHE_LAYOUTS, EXPERT_ATTENTIONS, EXPERT_DENSES, EXPERT_WEIGHTS, LEGACY_COMPUTE, Compute,
-                              legacy_compute_value)
+from atvla_jax.config import (CACHE_LAYOUTS, EXPERT_ATTENTIONS, EXPERT_DENSES, EXPERT_WEIGHTS, LEGACY_COMPUTE,
+                              SLOW_ATTENTIONS, Compute, legacy_compute_value)
 
 MIN_ITERS = 100  # fewer timed calls make p99 a single sample
 
@@ -63,6 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--cache-layout", default="token_major", choices=CACHE_LAYOUTS,
                    help="Compute.cache_layout: head_major = the slow stream lays the SlowCache out as the einsum "
                         "attention reads it, once, instead of every fast-stream call (issue 16)")
+    p.add_argument("--slow-attention", default="einsum", choices=SLOW_ATTENTIONS,
+                   help="Compute.slow_attention: the slow stream's self-attention (cudnn: the fused kernel, GPU only; "
+                        "issue 16)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="also trace N calls of the slow and of the fast stream with jax.profiler and summarise their "
                         "kernels (bench.trace_summary; 0: off)")
@@ -80,7 +83,7 @@ def compute_of(args):
                    expert_attention=legacy_compute_value("attention_impl", args.attention_impl),
                    expert_dense=legacy_compute_value("expert_kernels", args.expert_kernels),
                    fuse_expert=args.fuse_expert, expert_weights=args.expert_weights, euler_steps=args.euler_steps,
-                   cache_layout=args.cache_layout)
+                   cache_layout=args.cache_layout, slow_attention=args.slow_attention)
 
 
 def run(args):
