@@ -7,9 +7,11 @@
 #   EVAL_T (time kept for the eval, 120 s), SCENES (rendered scenes per task for grounding co-training,
 #   train/grounding.py, 8192; 0 = off). Measured on one H100 (docs/results.md): demos + scenes 82 s, 36,000 x 128
 #   steps 330 s, eval of six tasks x 200 episodes 80 s.
-# $OUT gets (8 files, the lent machine's limit) the card and timings, the exported checkpoint's files flat in ck/ (arrays.npz, meta.json, export.json: the lent machine does
-# not send nested folders back; put the first two in DIR/ckpt/step_N/ and export.json in DIR), the eval tables,
-# metrics and timings.
+# $OUT gets 6 files (the lent machine returns at most 8: a command that adds its own, e.g. a console log, still fits):
+# timings.txt (card and stage times), pretrain.log, pretrain_metrics.jsonl, export.tgz (the exported checkpoint:
+# `tar xzf export.tgz` gives export/{export.json, ckpt/step_N/{arrays.npz, meta.json}}, a folder
+# `train.main eval --models` and `--init` read), eval_all.json and eval_logs.txt (gpu_eval.sh). Until 2026-12-22 the
+# checkpoint came back as three flat files in ck/, and one of them was lost when a ninth file was added.
 set -uo pipefail
 source scripts/gpu_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
@@ -42,7 +44,7 @@ python -m train.main pretrain --run "$RUN" --demos "$RUN/demos" --tasks $TASKS -
   $SCENE_ARGS ${RECIPE:-} --no-progress 2>&1 | grep -v "Failed to import" | tee -a "$OUT_DIR/pretrain.log" | tail -5
 stamp pretrain
 python -m train.export --model "$RUN/pretrain" --out "$RUN/export" --demos "$RUN/demos" | tee -a "$OUT_DIR/pretrain.log"
-mkdir -p "$OUT_DIR/ck" && cp "$RUN"/export/ckpt/step_*/* "$RUN/export/export.json" "$OUT_DIR/ck/"
+tar czf "$OUT_DIR/export.tgz" -C "$RUN" export
 cp "$RUN/pretrain/metrics.jsonl" "$OUT_DIR/pretrain_metrics.jsonl"
 [ "${EVAL:-1}" = 0 ] && { stamp total; exit 0; }
 GPU_SETUP_DONE=1 MODEL="$RUN/pretrain" OUT="$OUT_DIR" RUN="$RUN" TASKS="$TASKS" bash scripts/gpu_eval.sh
