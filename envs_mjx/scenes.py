@@ -99,7 +99,7 @@ def render_scenes(task: str, n: int, seed: int, image_size: int = 32, chunk: int
     if along in ("approach", "mixed"):
       state = env.reset(key)
       home = state.obs["state"].reshape(2, 7)[:, :6]
-      pose = approach_pose(home, state.obs["privileged"], "left_grasp" in env.stage_names, jax.random.fold_in(key, 2))
+      pose = approach_pose(home, state.obs["privileged"], env.spec.two_arms, jax.random.fold_in(key, 2))
       placed = fields(env.posed_observation(state, pose, jax.random.fold_in(key, 3)))
       if along == "approach":
         return placed

@@ -140,6 +140,12 @@ class TaskSpec:
   horizon: int = 150
   physics: int = 0
 
+  @property
+  def two_arms(self) -> bool:
+    """Whether both arms act: a two-arm task's first sub-stage is the left arm's grasp ("left_grasp") and its
+    privileged layout is `privileged_two_arms`; a one-arm task acts with the right arm (`privileged_one_arm`)."""
+    return "left_grasp" in self.stage_names
+
 
 # ---- helpers tasks share -------------------------------------------------------------------
 

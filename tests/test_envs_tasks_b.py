@@ -120,3 +120,10 @@ def test_registered():
   with pytest.raises(ValueError, match="valid tasks"):
     envs_mjx.make("unscrew_the_bag")
   assert unscrew_lid.SPEC.contact_stage == 2 and unzip_bag.SPEC.contact_stage == 2
+
+
+def test_two_arms_names_the_bimanual_tasks():
+  """`TaskSpec.two_arms`: these three tasks, none of the one-arm ones (which scenes and Fig. 3 read it for)."""
+  from envs_mjx.tasks import open_drawer, pick_place, stamp
+  assert all(m.SPEC.two_arms for m in (unscrew_lid, unzip_bag, wipe_vase))
+  assert not any(m.SPEC.two_arms for m in (open_drawer, pick_place, stamp))

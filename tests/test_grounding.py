@@ -213,7 +213,8 @@ def test_approach_scenes_observe_the_reset_scene_with_the_grippers_placed(monkey
     def posed_observation(state, pose, key):  # writes the pose it was given into the state
         return {**state.obs, "state": jnp.concatenate([pose.reshape(-1), jnp.zeros(2)])}
 
-    env = types.SimpleNamespace(reset=reset, posed_observation=posed_observation, stage_names=("grasp", "place"))
+    env = types.SimpleNamespace(reset=reset, posed_observation=posed_observation,
+                                spec=types.SimpleNamespace(two_arms=False))
     monkeypatch.setattr(envs_mjx, "make", lambda task, image_size: env)
     got = render_scenes("pick_place", 3, seed=4, image_size=4, chunk=2, progress=False, along="approach")
     for i in range(3):

@@ -379,7 +379,7 @@ class Runner:
             frames = attention_mass.scripted_frames(env, a.eval_seed, a.fig3_episodes, a.fig3_every)
             os.makedirs(os.path.dirname(cache), exist_ok=True)
             np.savez(cache, **frames)
-        out = attention_mass.measure(lp, frames, "left_grasp" in env.stage_names, scene_lib.CAMERA_NAMES,
+        out = attention_mass.measure(lp, frames, env.spec.two_arms, scene_lib.CAMERA_NAMES,
                                      jax.random.PRNGKey(a.eval_seed))
         self._write(job, {"model": job.model.name, "variant": lp.cfg.variant, "seed": job.seed, "task": job.task,
                           "train_step": lp.meta["step"], "checkpoint": evaluated(lp), **out})
