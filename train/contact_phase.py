@@ -73,26 +73,34 @@ class GraspedStart:
         return getattr(self.env, name)
 
     def reset(self, key):
-        import jax
-        import jax.numpy as jnp
-        from envs_mjx.rollout import scripted_policy
-        init, act = scripted_policy(self.env)
-        state = self.env.reset(key)
-
-        def grasping(carry):
-            state, _, steps = carry
-            return (state.stage < self.stages_done) & (steps < self.max_steps)
-
-        def control(carry):
-            state, cstate, steps = carry
-            action, cstate = act(cstate, state)
-            return self.env.step(state, action), cstate, steps + 1
-
-        state, _, _ = jax.lax.while_loop(grasping, control, (state, init(state), jnp.zeros((), jnp.int32)))
-        return state._replace(done=jnp.zeros((), bool), info={**state.info, "step": jnp.zeros((), jnp.int32)})
+        return scripted_until(self.env, self.env.reset(key), lambda state: state.stage >= self.stages_done,
+                              self.max_steps)[0]
 
     def step(self, state, action):
         return self.env.step(state, action)
+
+
+def scripted_until(env, state, stop, max_steps: int):
+    """Run the task's scripted controller (with its touch) from `state` until `stop(state)` (a bool scalar) holds or
+    `max_steps` control steps passed (jittable: one `lax.while_loop`). Returns (the state, the control steps run);
+    the state starts a fresh episode (`done` False, its step count 0), so a policy handed it gets the task's whole
+    horizon."""
+    import jax
+    import jax.numpy as jnp
+    from envs_mjx.rollout import scripted_policy
+    init, act = scripted_policy(env)
+
+    def going(carry):
+        state, _, steps = carry
+        return jnp.logical_not(stop(state)) & (steps < max_steps)
+
+    def control(carry):
+        state, cstate, steps = carry
+        action, cstate = act(cstate, state)
+        return env.step(state, action), cstate, steps + 1
+
+    state, _, steps = jax.lax.while_loop(going, control, (state, init(state), jnp.zeros((), jnp.int32)))
+    return state._replace(done=jnp.zeros((), bool), info={**state.info, "step": jnp.zeros((), jnp.int32)}), steps
 
 
 def load_contact_phase(demos: str, tasks, cfg, relative_chunk: int = 0, per_step_stats: bool = False):

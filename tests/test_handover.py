@@ -1,0 +1,36 @@
+"""train.handover: the scripted oracle drives the reach up to a distance from the named object, then hands over."""
+import jax
+import numpy as np
+import pytest
+
+import envs_mjx
+from train.contact_phase import scripted_until
+from train.handover import HandoverStart
+
+
+def test_handover_stops_the_oracle_within_the_distance_and_starts_a_fresh_episode():
+    """One program (one compile of the oracle's loop per start): a 6 cm handover and one beyond the reset."""
+    env = envs_mjx.make("pick_place", render=False)
+    near, beyond = HandoverStart(env, "pick_place", 0.06), HandoverStart(env, "pick_place", 5.0)
+
+    def one(key):
+        state0 = env.reset(key)
+        s, steps = scripted_until(env, state0, near.handed_over, near.max_steps)  # what near.reset runs
+        b, b_steps = scripted_until(env, state0, beyond.handed_over, beyond.max_steps)
+        return {"far": near.distance(state0), "d": near.distance(s), "steps": steps, "stage": s.stage,
+                "done": s.done, "step": s.info["step"], "b_steps": b_steps, "b_qpos": b.data.qpos,
+                "qpos0": state0.data.qpos}
+    r = jax.device_get(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(3), 3)))
+    assert np.all(r["far"] > 0.06)  # the reset is farther than the handover: the oracle has to drive
+    assert np.all(r["steps"] > 0) and np.all(r["steps"] < env.horizon)
+    assert np.all(r["d"] < 0.06) and np.all(r["stage"] == 0)  # inside 6 cm, before its own grasp
+    assert not np.any(r["done"]) and np.all(r["step"] == 0)  # a fresh episode: the policy gets the whole horizon
+    assert np.all(r["b_steps"] == 0)  # beyond the reset's distance: handed over at the reset itself
+    np.testing.assert_array_equal(r["b_qpos"], r["qpos0"])
+
+
+def test_bad_handover_is_a_clear_error():
+    with pytest.raises(ValueError, match="distance_m"):
+        HandoverStart(envs_mjx.make("pick_place", render=False), "pick_place", 0.0)
+    with pytest.raises(ValueError, match="two-arm"):
+        HandoverStart(envs_mjx.make("wipe_vase", render=False), "wipe_vase", 0.05)

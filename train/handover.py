@@ -1,0 +1,158 @@
+"""Where a closed-loop miss is decided: the scripted oracle drives the reach until the right gripper's pads are
+within a distance of the named object, then the policy takes over from that state.
+
+A policy that misses from the reset but grasps when handed over a few cm from the object has its fault early in
+the reach (a wrong heading it does not correct, on states of its own); one that misses even from there lacks the
+last few cm (close-range precision). The rows are the same episodes (`train.main eval`'s reset and policy keys),
+so they pair, and each row's handover is the same oracle trajectory cut at another point:
+
+  - `reset`: no handover (the eval as `train.main eval` runs it);
+  - `d=D cm`: `HandoverStart(env, task, D)`: `reset` runs the scripted controller until the pads' midpoint is
+    within D of the named object's centre (`failure_modes.make_probe`), or the first sub-stage is done, or the
+    task's horizon has passed; the policy then gets the task's whole horizon (`contact_phase.scripted_until`);
+  - `oracle`: the scripted controller alone, whole episodes, from the same resets.
+
+Each handover row also records how it was handed over: the share of episodes whose oracle already finished the
+first sub-stage before it came within D (that row's grasp is then the oracle's), and the median distance and
+oracle steps at the handover.
+
+    python -m train.handover --model checkpoints/vanilla_sim_small --task pick_place --distances 10 6 3 \
+        --episodes 200 --json docs/data/learn/handover_pick_place.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+
+from train.failure_modes import CANDIDATES, make_probe
+from train.main import DEFAULT_HELD  # train.main eval's held budget (a constant: no JAX is imported for it)
+
+
+class HandoverStart:
+    """`env` whose `reset` runs the scripted controller until the right pads are within `distance_m` of the named
+    object (or its first sub-stage is done, or `max_steps` control steps passed: default the task's horizon)."""
+
+    def __init__(self, env, task: str, distance_m: float, max_steps: int | None = None):
+        if not distance_m > 0:
+            raise ValueError(f"HandoverStart: distance_m={distance_m!r}: expected > 0 (metres)")
+        if env.spec.two_arms:
+            raise ValueError(f"HandoverStart: task {task!r} is a two-arm task; the handover is by the right "
+                             "gripper's distance to a one-arm task's named object")
+        self.env, self.distance_m = env, float(distance_m)
+        self.max_steps = int(max_steps or env.horizon)
+        self._probe = make_probe(env, task)
+
+    def __getattr__(self, name):  # horizon, stage_names, spec, h, ...: the env's
+        return getattr(self.env, name)
+
+    def distance(self, state):
+        """The right pads' midpoint's distance to the named object's centre (m)."""
+        import jax.numpy as jnp
+        p = self._probe(state)
+        return jnp.linalg.norm(p["pads"] - p["cands"][p["target"]])
+
+    def handed_over(self, state):
+        """Whether the oracle stops at `state`: the pads within the distance, or the first sub-stage done."""
+        return (self.distance(state) < self.distance_m) | (state.stage >= 1)
+
+    def reset(self, key):
+        from train.contact_phase import scripted_until
+        return scripted_until(self.env, self.env.reset(key), self.handed_over, self.max_steps)[0]
+
+    def step(self, state, action):
+        return self.env.step(state, action)
+
+
+def handover_record(start: HandoverStart, resets) -> dict:
+    """For reset keys `[N]`, how `start` hands over: {"grasped_before": [N] bool (the oracle finished the first
+    sub-stage first: the policy then starts holding), "distance_m": [N], "oracle_steps": [N]}."""
+    import jax
+    from train.contact_phase import scripted_until
+
+    def one(key):
+        state, steps = scripted_until(start.env, start.env.reset(key), start.handed_over, start.max_steps)
+        return {"grasped_before": state.stage >= 1, "distance_m": start.distance(state), "oracle_steps": steps}
+    return jax.device_get(jax.jit(jax.vmap(one))(resets))
+
+
+def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: int = 100, seed: int = 1000,
+             exec_steps: int = 16, exec_steps_held: int | None = DEFAULT_HELD, oracle: bool = True) -> dict:
+    """The rows of the module docstring for the checkpoint at `model` on `task`'s `episodes` eval episodes (eval
+    seed `seed`; the chunk schedule of `train.main eval`: `exec_steps` free, `exec_steps_held` holding)."""
+    import jax
+    import jax.numpy as jnp
+
+    import envs_mjx
+    from envs_mjx.rollout import episode
+    from train.evaluate import EvalConfig, episode_keys, make_rollout, run_episodes, summarize, task_salt
+    from train.trainer import load_policy
+
+    lp = load_policy(model)
+    ecfg = EvalConfig(episodes=episodes, batch=min(batch, episodes), exec_steps=exec_steps, seed=seed,
+                      exec_steps_held=exec_steps_held)
+    env = envs_mjx.make(task, image_size=lp.cfg.image_size)
+    resets = jnp.concatenate([r for _, r in episode_keys(seed, task_salt(task), episodes, ecfg.batch)])[:episodes]
+    out = {"model": model, "step": lp.meta["step"], "sha256": lp.meta["sha256"], "task": task, "eval_seed": seed,
+           "episodes": episodes, "exec_steps": exec_steps, "exec_steps_held": exec_steps_held, "rows": {}}
+
+    def report(label, row):
+        out["rows"][label] = row
+        how = row.get("handover")
+        print(f"[handover] {task} {label:9s} " + "  ".join(
+            f"{s['name']} {s['rate']:.3f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]" for s in row["stages"])
+            + ("" if how is None else f"  (oracle grasped first {how['grasped_before_share']:.2f}, "
+                                      f"{how['distance_mm_median']:.0f} mm after {how['oracle_steps_median']:.0f} steps)"),
+            flush=True)
+
+    for d in [None, *distances_cm]:
+        start = env if d is None else HandoverStart(env, task, d / 100.0)
+        rollout = make_rollout(start, lp.cfg, ecfg, lp.stats, compute=lp.compute)
+        reached, diag = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
+        row = summarize(reached, env.stage_names, diag)
+        if d is not None:
+            rec = handover_record(start, resets)
+            row["handover"] = {"distance_cm": float(d), "grasped_before_share": float(np.mean(rec["grasped_before"])),
+                               "distance_mm_median": float(np.median(rec["distance_m"]) * 1e3),
+                               "oracle_steps_median": float(np.median(rec["oracle_steps"])),
+                               "grasped_before": np.asarray(rec["grasped_before"]).astype(int).tolist()}
+        report("reset" if d is None else f"d={d:g}cm", row)
+    if oracle:
+        final = jax.device_get(jax.jit(jax.vmap(lambda k: episode(env, k, record=None)[0].stage))(resets))
+        reached = np.asarray(final)[:, None] > np.arange(len(env.stage_names))[None, :]
+        report("oracle", summarize(reached, env.stage_names, {}))
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m train.handover", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True, help="checkpoint or stage folder")
+    p.add_argument("--task", default="pick_place", choices=sorted(CANDIDATES), help="a one-arm task")
+    p.add_argument("--distances", nargs="+", type=float, default=[10.0, 6.0, 3.0], metavar="CM",
+                   help="handover distances (cm), each a row")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--batch", type=int, default=100)
+    p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
+    p.add_argument("--exec-steps", type=int, default=16, help="as train.main eval's (default 16)")
+    p.add_argument("--exec-steps-held", type=int, default=None,
+                   help="as train.main eval's: default 1 when --exec-steps is larger, 0 = off")
+    p.add_argument("--no-oracle", action="store_true", help="skip the scripted controller's row")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    if a.episodes < 1 or a.batch < 1 or a.exec_steps < 1 or (a.exec_steps_held or 0) < 0:
+        p.error("--episodes, --batch and --exec-steps must be >= 1, --exec-steps-held >= 0")
+    if any(not d > 0 for d in a.distances):
+        p.error(f"--distances {a.distances}: each must be > 0 (cm)")
+    from train.main import held_budget
+    out = handover(a.model, a.task, a.distances, a.episodes, a.batch, a.seed, a.exec_steps,
+                   held_budget(a.exec_steps, a.exec_steps_held, None), oracle=not a.no_oracle)
+    if a.json:
+        os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
