@@ -32,5 +32,7 @@ def test_handover_stops_the_oracle_within_the_distance_and_starts_a_fresh_episod
 def test_bad_handover_is_a_clear_error():
     with pytest.raises(ValueError, match="distance_m"):
         HandoverStart(envs_mjx.make("pick_place", render=False), "pick_place", 0.0)
+    with pytest.raises(ValueError, match="max_steps"):
+        HandoverStart(envs_mjx.make("pick_place", render=False), "pick_place", None)
     with pytest.raises(ValueError, match="two-arm"):
         HandoverStart(envs_mjx.make("wipe_vase", render=False), "wipe_vase", 0.05)

@@ -10,6 +10,7 @@ so they pair, and each row's handover is the same oracle trajectory cut at anoth
   - `d=D cm`: `HandoverStart(env, task, D)`: `reset` runs the scripted controller until the pads' midpoint is
     within D of the named object's centre (`failure_modes.make_probe`), or the first sub-stage is done, or the
     task's horizon has passed; the policy then gets the task's whole horizon (`contact_phase.scripted_until`);
+  - `k=K`: the same, by the oracle's first K control steps (`--after-steps`);
   - `oracle`: the scripted controller alone, whole episodes, from the same resets.
 
 Each handover row also records how it was handed over: the share of episodes whose oracle already finished the
@@ -33,16 +34,20 @@ from train.main import DEFAULT_HELD  # train.main eval's held budget (a constant
 
 class HandoverStart:
     """`env` whose `reset` runs the scripted controller until the right pads are within `distance_m` of the named
-    object (or its first sub-stage is done, or `max_steps` control steps passed: default the task's horizon)."""
+    object (or its first sub-stage is done, or `max_steps` control steps passed: default the task's horizon).
+    `distance_m=None`: by steps alone, the oracle's first `max_steps` control steps (or to its first sub-stage)."""
 
-    def __init__(self, env, task: str, distance_m: float, max_steps: int | None = None):
-        if not distance_m > 0:
-            raise ValueError(f"HandoverStart: distance_m={distance_m!r}: expected > 0 (metres)")
+    def __init__(self, env, task: str, distance_m: float | None, max_steps: int | None = None):
+        if distance_m is None and not (isinstance(max_steps, int) and max_steps >= 0):
+            raise ValueError(f"HandoverStart: by steps alone (distance_m=None) max_steps={max_steps!r}: expected an "
+                             "integer >= 0")
+        if distance_m is not None and not distance_m > 0:
+            raise ValueError(f"HandoverStart: distance_m={distance_m!r}: expected > 0 (metres) or None")
         if env.spec.two_arms:
             raise ValueError(f"HandoverStart: task {task!r} is a two-arm task; the handover is by the right "
                              "gripper's distance to a one-arm task's named object")
-        self.env, self.distance_m = env, float(distance_m)
-        self.max_steps = int(max_steps or env.horizon)
+        self.env, self.distance_m = env, None if distance_m is None else float(distance_m)
+        self.max_steps = int(env.horizon if max_steps is None else max_steps)
         self._probe = make_probe(env, task)
 
     def __getattr__(self, name):  # horizon, stage_names, spec, h, ...: the env's
@@ -56,6 +61,8 @@ class HandoverStart:
 
     def handed_over(self, state):
         """Whether the oracle stops at `state`: the pads within the distance, or the first sub-stage done."""
+        if self.distance_m is None:
+            return state.stage >= 1
         return (self.distance(state) < self.distance_m) | (state.stage >= 1)
 
     def reset(self, key):
@@ -79,7 +86,8 @@ def handover_record(start: HandoverStart, resets) -> dict:
 
 
 def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: int = 100, seed: int = 1000,
-             exec_steps: int = 16, exec_steps_held: int | None = DEFAULT_HELD, oracle: bool = True) -> dict:
+             exec_steps: int = 16, exec_steps_held: int | None = DEFAULT_HELD, oracle: bool = True,
+             after_steps=(), reset_row: bool = True) -> dict:
     """The rows of the module docstring for the checkpoint at `model` on `task`'s `episodes` eval episodes (eval
     seed `seed`; the chunk schedule of `train.main eval`: `exec_steps` free, `exec_steps_held` holding)."""
     import jax
@@ -107,18 +115,22 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
                                       f"{how['distance_mm_median']:.0f} mm after {how['oracle_steps_median']:.0f} steps)"),
             flush=True)
 
-    for d in [None, *distances_cm]:
-        start = env if d is None else HandoverStart(env, task, d / 100.0)
-        rollout = make_rollout(start, lp.cfg, ecfg, lp.stats, compute=lp.compute)
+    starts = ([("reset", None)] if reset_row else []) + \
+        [(f"d={d:g}cm", HandoverStart(env, task, d / 100.0)) for d in distances_cm] + \
+        [(f"k={k}", HandoverStart(env, task, None, max_steps=int(k))) for k in after_steps]
+    for label, start in starts:
+        rollout = make_rollout(start or env, lp.cfg, ecfg, lp.stats, compute=lp.compute)
         reached, diag = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
         row = summarize(reached, env.stage_names, diag)
-        if d is not None:
+        if start is not None:
             rec = handover_record(start, resets)
-            row["handover"] = {"distance_cm": float(d), "grasped_before_share": float(np.mean(rec["grasped_before"])),
+            row["handover"] = {"distance_cm": None if start.distance_m is None else start.distance_m * 100,
+                               "max_steps": start.max_steps,
+                               "grasped_before_share": float(np.mean(rec["grasped_before"])),
                                "distance_mm_median": float(np.median(rec["distance_m"]) * 1e3),
                                "oracle_steps_median": float(np.median(rec["oracle_steps"])),
                                "grasped_before": np.asarray(rec["grasped_before"]).astype(int).tolist()}
-        report("reset" if d is None else f"d={d:g}cm", row)
+        report(label, row)
     if oracle:
         final = jax.device_get(jax.jit(jax.vmap(lambda k: episode(env, k, record=None)[0].stage))(resets))
         reached = np.asarray(final)[:, None] > np.arange(len(env.stage_names))[None, :]
@@ -130,8 +142,11 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.handover", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", required=True, help="checkpoint or stage folder")
     p.add_argument("--task", default="pick_place", choices=sorted(CANDIDATES), help="a one-arm task")
-    p.add_argument("--distances", nargs="+", type=float, default=[10.0, 6.0, 3.0], metavar="CM",
+    p.add_argument("--distances", nargs="*", type=float, default=[10.0, 6.0, 3.0], metavar="CM",
                    help="handover distances (cm), each a row")
+    p.add_argument("--after-steps", nargs="*", type=int, default=[], metavar="K",
+                   help="also rows handed over after the oracle's first K control steps")
+    p.add_argument("--no-reset", action="store_true", help="skip the row without a handover")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--batch", type=int, default=100)
     p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
@@ -145,9 +160,12 @@ def main(argv=None):
         p.error("--episodes, --batch and --exec-steps must be >= 1, --exec-steps-held >= 0")
     if any(not d > 0 for d in a.distances):
         p.error(f"--distances {a.distances}: each must be > 0 (cm)")
+    if any(k < 0 for k in a.after_steps):
+        p.error(f"--after-steps {a.after_steps}: each must be >= 0")
     from train.main import held_budget
     out = handover(a.model, a.task, a.distances, a.episodes, a.batch, a.seed, a.exec_steps,
-                   held_budget(a.exec_steps, a.exec_steps_held, None), oracle=not a.no_oracle)
+                   held_budget(a.exec_steps, a.exec_steps_held, None), oracle=not a.no_oracle,
+                   after_steps=a.after_steps, reset_row=not a.no_reset)
     if a.json:
         os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
         with open(a.json, "w") as f:
