@@ -280,16 +280,29 @@ def failure_modes(model: str, tasks, episodes: int = 200, batch: int = 100, seed
     return out
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True)
-    p.add_argument("--tasks", nargs="+", default=list(CANDIDATES))
+def add_episode_args(p: argparse.ArgumentParser):
+    """The closed-loop flags this module and `train.handover` share: which eval episodes, and the chunk schedule."""
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--batch", type=int, default=100)
     p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
     p.add_argument("--exec-steps", type=int, default=16, help="as train.main eval's (default 16)")
     p.add_argument("--exec-steps-held", type=int, default=None,
                    help="as train.main eval's: default 1 when --exec-steps is larger, 0 = off")
+
+
+def write_json(path: str | None, out: dict):
+    """`out` as JSON at `path` (its folder made), when a path is given."""
+    if path:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True)
+    p.add_argument("--tasks", nargs="+", default=list(CANDIDATES))
+    add_episode_args(p)
     p.add_argument("--reach-mm", type=float, default=20.0)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -301,10 +314,7 @@ def main(argv=None):
     from train.main import held_budget
     out = failure_modes(a.model, a.tasks, a.episodes, a.batch, a.seed, a.exec_steps, a.reach_mm / 1e3,
                         held_budget(a.exec_steps, a.exec_steps_held, None))
-    if a.json:
-        os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+    write_json(a.json, out)
 
 
 if __name__ == "__main__":

@@ -23,12 +23,10 @@ oracle steps at the handover.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 
 import numpy as np
 
-from train.failure_modes import CANDIDATES, make_probe
+from train.failure_modes import CANDIDATES, add_episode_args, make_probe, write_json
 from train.main import DEFAULT_HELD  # train.main eval's held budget (a constant: no JAX is imported for it)
 
 
@@ -147,12 +145,7 @@ def main(argv=None):
     p.add_argument("--after-steps", nargs="*", type=int, default=[], metavar="K",
                    help="also rows handed over after the oracle's first K control steps")
     p.add_argument("--no-reset", action="store_true", help="skip the row without a handover")
-    p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--batch", type=int, default=100)
-    p.add_argument("--seed", type=int, default=1000, help="eval seed (as train.main eval --eval-seed)")
-    p.add_argument("--exec-steps", type=int, default=16, help="as train.main eval's (default 16)")
-    p.add_argument("--exec-steps-held", type=int, default=None,
-                   help="as train.main eval's: default 1 when --exec-steps is larger, 0 = off")
+    add_episode_args(p)
     p.add_argument("--no-oracle", action="store_true", help="skip the scripted controller's row")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -166,10 +159,7 @@ def main(argv=None):
     out = handover(a.model, a.task, a.distances, a.episodes, a.batch, a.seed, a.exec_steps,
                    held_budget(a.exec_steps, a.exec_steps_held, None), oracle=not a.no_oracle,
                    after_steps=a.after_steps, reset_row=not a.no_reset)
-    if a.json:
-        os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+    write_json(a.json, out)
 
 
 if __name__ == "__main__":
