@@ -9,6 +9,8 @@ already grasping the stamp").
   until those sub-stages are done (at most `max_steps` control steps), so the policy starts holding the object; the
   grasp sub-stages count as reached (as the paper, whose baselines show "-" there). `step` is the env's, so
   `train.evaluate.make_rollout` runs it as any env; the policy then gets the task's whole horizon.
+- `ScriptedStart`: the base of such env wrappers (`train.handover.HandoverStart` is another): `reset` runs the
+  scripted controller until `handed_over(state)`, `contact_phase.scripted_until`.
 - `train_baseline(...)`: one training stage of a baseline (`config.BASELINES`) on the contact phase, sized like the
   pretrained checkpoint: VTLA starts from its slow stream (the VLM stand-in: VTLA builds on a pretrained VLM), RDP
   from scratch, its PCA fitted on the contact frames' markers. It resumes in its folder like every stage.
@@ -58,7 +60,22 @@ def contact_phase(stages_done: dict[str, int]):
     return select
 
 
-class GraspedStart:
+class ScriptedStart:
+    """`env` whose `reset` runs the scripted controller from the usual reset until `self.handed_over(state)` (or
+    `self.max_steps` control steps passed), then hands the state to whoever steps it; `step` and every other
+    attribute (horizon, stage_names, spec, ...) are the env's. Subclasses set `env`, `max_steps`, `handed_over`."""
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key):
+        return scripted_until(self.env, self.env.reset(key), self.handed_over, self.max_steps)[0]
+
+    def step(self, state, action):
+        return self.env.step(state, action)
+
+
+class GraspedStart(ScriptedStart):
     """`env` whose episodes start in the grasped configuration: `reset` runs the scripted controller until the
     sub-stages before `env.spec.contact_stage` are done (or `max_steps` control steps passed)."""
 
@@ -69,15 +86,8 @@ class GraspedStart:
         self.stages_done = int(env.spec.contact_stage)
         self.max_steps = int(max_steps or env.horizon)
 
-    def __getattr__(self, name):  # horizon, stage_names, spec, ...: the env's
-        return getattr(self.env, name)
-
-    def reset(self, key):
-        return scripted_until(self.env, self.env.reset(key), lambda state: state.stage >= self.stages_done,
-                              self.max_steps)[0]
-
-    def step(self, state, action):
-        return self.env.step(state, action)
+    def handed_over(self, state):
+        return state.stage >= self.stages_done
 
 
 def scripted_until(env, state, stop, max_steps: int):

@@ -26,11 +26,12 @@ import argparse
 
 import numpy as np
 
+from train.contact_phase import ScriptedStart
 from train.failure_modes import CANDIDATES, add_episode_args, make_probe, write_json
 from train.main import DEFAULT_HELD  # train.main eval's held budget (a constant: no JAX is imported for it)
 
 
-class HandoverStart:
+class HandoverStart(ScriptedStart):
     """`env` whose `reset` runs the scripted controller until the right pads are within `distance_m` of the named
     object (or its first sub-stage is done, or `max_steps` control steps passed: default the task's horizon).
     `distance_m=None`: by steps alone, the oracle's first `max_steps` control steps (or to its first sub-stage)."""
@@ -48,9 +49,6 @@ class HandoverStart:
         self.max_steps = int(env.horizon if max_steps is None else max_steps)
         self._probe = make_probe(env, task)
 
-    def __getattr__(self, name):  # horizon, stage_names, spec, h, ...: the env's
-        return getattr(self.env, name)
-
     def distance(self, state):
         """The right pads' midpoint's distance to the named object's centre (m)."""
         import jax.numpy as jnp
@@ -62,13 +60,6 @@ class HandoverStart:
         if self.distance_m is None:
             return state.stage >= 1
         return (self.distance(state) < self.distance_m) | (state.stage >= 1)
-
-    def reset(self, key):
-        from train.contact_phase import scripted_until
-        return scripted_until(self.env, self.env.reset(key), self.handed_over, self.max_steps)[0]
-
-    def step(self, state, action):
-        return self.env.step(state, action)
 
 
 def handover_record(start: HandoverStart, resets) -> dict:

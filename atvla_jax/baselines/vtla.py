@@ -61,7 +61,7 @@ def tactile_tokens(params: dict, vt_image: jax.Array, cfg: Config, *, compute: C
     x = dense(params["patch_embed"], patchify(vt_image.astype(dtype) * 2.0 - 1.0, cfg.vt_patch))  # [B, P, n, D]
     x = x + params["position"].astype(dtype) + params["pad"].astype(dtype)[None, :, None]
     b, p, n, d = x.shape
-    x = transformer_stack(params["vit"], x.reshape(b * p, n, d), None, cfg.slow_kv_heads)
+    x = transformer_stack(params["vit"], x.reshape(b * p, n, d), None, cfg.slow_kv_heads, compute.slow_attention)
     return layer_norm(params["norm"], x).reshape(b, p * n, d)
 
 

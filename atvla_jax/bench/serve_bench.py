@@ -183,7 +183,8 @@ def run(args):
     xla_flops = {k: program_flops(f, *a, cfg=cfg, compute=c) for k, (f, a, c) in programs.items()}
     flops["apply"], xla_flops["apply"] = flops["slow"] + flops["fast"], xla_flops["slow"] + xla_flops["fast"]
     floors = {k: {"bytes": bytes_read[k], "flops": flops[k], "xla_flops": xla_flops[k],
-                  "bytes_floor_ms": bytes_read[k] / bandwidth * 1e3, "flops_floor_ms": flops[k] / matmul_rate * 1e3} for k in latency}
+                  "bytes_floor_ms": bytes_read[k] / bandwidth * 1e3, "flops_floor_ms": flops[k] / matmul_rate * 1e3}
+              for k in latency}
     for k, f in floors.items():
         f["floor_ms"] = max(v for v in (f["bytes_floor_ms"], f["flops_floor_ms"]) if v == v)  # skip NaN
         f["bytes_floor_fraction"] = f["bytes_floor_ms"] / latency[k]["p50_ms"]  # of the bytes floor, reached at p50
