@@ -36,3 +36,26 @@ def test_bad_handover_is_a_clear_error():
         HandoverStart(envs_mjx.make("pick_place", render=False), "pick_place", None)
     with pytest.raises(ValueError, match="two-arm"):
         HandoverStart(envs_mjx.make("wipe_vase", render=False), "wipe_vase", 0.05)
+
+
+def test_off_path_handover_starts_the_policy_beside_the_oracle_path():
+    """`shift_m`: the env executes the oracle's command moved sideways, so the handover is that far off its path."""
+    env = envs_mjx.make("pick_place", render=False)
+    on, off = HandoverStart(env, "pick_place", 0.10), HandoverStart(env, "pick_place", 0.10, shift_m=0.03)
+
+    def one(key):
+        s_on, _ = on.run(key)
+        s_off, _ = off.run(key)
+        return {"on": on.lateral(s_on), "off": off.lateral(s_off), "d_off": off.distance(s_off),
+                "shift": jax.numpy.linalg.norm(off.executed_offset(env.reset(key)))}
+    r = jax.device_get(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(3), 4)))
+    assert on.executed_offset(env.reset(jax.random.PRNGKey(0))) is None  # no shift: the oracle's own commands
+    np.testing.assert_allclose(r["shift"], 0.03, rtol=1e-5)
+    assert np.all(r["on"] < 0.005)  # on the path: centred over the object
+    assert np.median(r["off"]) > 0.025 and np.all(r["off"] < 0.035)  # ~3 cm beside it
+    assert np.all(r["d_off"] < 0.10)  # still handed over within the distance
+
+
+def test_bad_shift_is_a_clear_error():
+    with pytest.raises(ValueError, match="shift_m"):
+        HandoverStart(envs_mjx.make("pick_place", render=False), "pick_place", 0.10, shift_m=-0.01)

@@ -69,7 +69,17 @@ class ScriptedStart:
         return getattr(self.env, name)
 
     def reset(self, key):
-        return scripted_until(self.env, self.env.reset(key), self.handed_over, self.max_steps)[0]
+        return self.run(key)[0]
+
+    def run(self, key):
+        """(the handed-over state, the oracle's control steps) from the reset of `key`."""
+        state = self.env.reset(key)
+        return scripted_until(self.env, state, self.handed_over, self.max_steps, self.executed_offset(state))
+
+    def executed_offset(self, state):
+        """What the env executes on top of the oracle's command during the scripted part (`[14]`, or None: the
+        oracle's command as it is); `state` is the reset's. Subclasses that move the oracle off its path set it."""
+        return None
 
     def step(self, state, action):
         return self.env.step(state, action)
@@ -90,11 +100,12 @@ class GraspedStart(ScriptedStart):
         return state.stage >= self.stages_done
 
 
-def scripted_until(env, state, stop, max_steps: int):
+def scripted_until(env, state, stop, max_steps: int, offset=None):
     """Run the task's scripted controller (with its touch) from `state` until `stop(state)` (a bool scalar) holds or
     `max_steps` control steps passed (jittable: one `lax.while_loop`). Returns (the state, the control steps run);
     the state starts a fresh episode (`done` False, its step count 0), so a policy handed it gets the task's whole
-    horizon."""
+    horizon. `offset` (`[14]` or None): added to every command the env executes (the oracle's target moved, e.g.
+    sideways: `train.handover`'s off-path rows); the oracle itself is not told."""
     import jax
     import jax.numpy as jnp
     from envs_mjx.rollout import scripted_policy
@@ -107,7 +118,7 @@ def scripted_until(env, state, stop, max_steps: int):
     def control(carry):
         state, cstate, steps = carry
         action, cstate = act(cstate, state)
-        return env.step(state, action), cstate, steps + 1
+        return env.step(state, action if offset is None else action + offset), cstate, steps + 1
 
     state, _, steps = jax.lax.while_loop(going, control, (state, init(state), jnp.zeros((), jnp.int32)))
     return state._replace(done=jnp.zeros((), bool), info={**state.info, "step": jnp.zeros((), jnp.int32)}), steps

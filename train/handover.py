@@ -11,7 +11,12 @@ so they pair, and each row's handover is the same oracle trajectory cut at anoth
     within D of the named object's centre (`failure_modes.make_probe`), or the first sub-stage is done, or the
     task's horizon has passed; the policy then gets the task's whole horizon (`contact_phase.scripted_until`);
   - `k=K`: the same, by the oracle's first K control steps (`--after-steps`);
-  - `oracle`: the scripted controller alone, whole episodes, from the same resets.
+  - `oracle`: the scripted controller alone, whole episodes, from the same resets;
+  - `d=D cm, off S cm` (`--shifts S`): handed over at D (the first of `--distances`) from off the oracle's path:
+    while it drives, the env executes its command moved S cm sideways (in x-y, a direction drawn per episode from
+    the reset's rng), so the policy starts S cm beside where the oracle would be, as its own misses are. A policy
+    that grasps from there corrects a lateral error it sees; one that misses from there never learnt to (the demos
+    never leave the oracle's path).
 
 Each handover row also records how it was handed over: the share of episodes whose oracle already finished the
 first sub-stage before it came within D (that row's grasp is then the oracle's), and the median distance and
@@ -30,24 +35,47 @@ from train.contact_phase import ScriptedStart
 from train.failure_modes import CANDIDATES, add_episode_args, make_probe, write_json
 from train.main import DEFAULT_HELD  # train.main eval's held budget (a constant: no JAX is imported for it)
 
+_SHIFT_SALT = 0x5F7  # folds the reset's rng into the off-path row's direction
+
 
 class HandoverStart(ScriptedStart):
     """`env` whose `reset` runs the scripted controller until the right pads are within `distance_m` of the named
     object (or its first sub-stage is done, or `max_steps` control steps passed: default the task's horizon).
     `distance_m=None`: by steps alone, the oracle's first `max_steps` control steps (or to its first sub-stage)."""
 
-    def __init__(self, env, task: str, distance_m: float | None, max_steps: int | None = None):
+    def __init__(self, env, task: str, distance_m: float | None, max_steps: int | None = None, shift_m: float = 0.0):
         if distance_m is None and not (isinstance(max_steps, int) and max_steps >= 0):
             raise ValueError(f"HandoverStart: by steps alone (distance_m=None) max_steps={max_steps!r}: expected an "
                              "integer >= 0")
         if distance_m is not None and not distance_m > 0:
             raise ValueError(f"HandoverStart: distance_m={distance_m!r}: expected > 0 (metres) or None")
+        if not shift_m >= 0:
+            raise ValueError(f"HandoverStart: shift_m={shift_m!r}: expected a sideways offset >= 0 (metres)")
         if env.spec.two_arms:
             raise ValueError(f"HandoverStart: task {task!r} is a two-arm task; the handover is by the right "
                              "gripper's distance to a one-arm task's named object")
         self.env, self.distance_m = env, None if distance_m is None else float(distance_m)
         self.max_steps = int(env.horizon if max_steps is None else max_steps)
+        self.shift_m = float(shift_m)
         self._probe = make_probe(env, task)
+
+    def executed_offset(self, state):
+        """`shift_m` sideways on the right arm's x-y target, in a direction drawn from the reset's rng (or None)."""
+        if self.shift_m == 0:
+            return None
+        import jax
+        import jax.numpy as jnp
+        from envs_mjx.env import ACTION_DIM, ARM_AXES
+        angle = jax.random.uniform(jax.random.fold_in(state.info["rng"], _SHIFT_SALT), (), maxval=2 * jnp.pi)
+        right_x = len(ARM_AXES) + ARM_AXES.index("x")  # the right arm's x, then y
+        return jnp.zeros((ACTION_DIM,)).at[right_x:right_x + 2].set(self.shift_m * jnp.stack(
+            [jnp.cos(angle), jnp.sin(angle)]))
+
+    def lateral(self, state):
+        """The right pads' midpoint's x-y distance to the named object's centre (m)."""
+        import jax.numpy as jnp
+        p = self._probe(state)
+        return jnp.linalg.norm((p["pads"] - p["cands"][p["target"]])[:2])
 
     def distance(self, state):
         """The right pads' midpoint's distance to the named object's centre (m)."""
@@ -64,19 +92,20 @@ class HandoverStart(ScriptedStart):
 
 def handover_record(start: HandoverStart, resets) -> dict:
     """For reset keys `[N]`, how `start` hands over: {"grasped_before": [N] bool (the oracle finished the first
-    sub-stage first: the policy then starts holding), "distance_m": [N], "oracle_steps": [N]}."""
+    sub-stage first: the policy then starts holding), "distance_m": [N], "lateral_m": [N] (its x-y part),
+    "oracle_steps": [N]}."""
     import jax
-    from train.contact_phase import scripted_until
 
     def one(key):
-        state, steps = scripted_until(start.env, start.env.reset(key), start.handed_over, start.max_steps)
-        return {"grasped_before": state.stage >= 1, "distance_m": start.distance(state), "oracle_steps": steps}
+        state, steps = start.run(key)
+        return {"grasped_before": state.stage >= 1, "distance_m": start.distance(state),
+                "lateral_m": start.lateral(state), "oracle_steps": steps}
     return jax.device_get(jax.jit(jax.vmap(one))(resets))
 
 
 def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: int = 100, seed: int = 1000,
              exec_steps: int = 16, exec_steps_held: int | None = DEFAULT_HELD, oracle: bool = True,
-             after_steps=(), reset_row: bool = True) -> dict:
+             after_steps=(), reset_row: bool = True, shifts_cm=()) -> dict:
     """The rows of the module docstring for the checkpoint at `model` on `task`'s `episodes` eval episodes (eval
     seed `seed`; the chunk schedule of `train.main eval`: `exec_steps` free, `exec_steps_held` holding)."""
     import jax
@@ -101,12 +130,15 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
         print(f"[handover] {task} {label:9s} " + "  ".join(
             f"{s['name']} {s['rate']:.3f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]" for s in row["stages"])
             + ("" if how is None else f"  (oracle grasped first {how['grasped_before_share']:.2f}, "
-                                      f"{how['distance_mm_median']:.0f} mm after {how['oracle_steps_median']:.0f} steps)"),
+                                      f"{how['distance_mm_median']:.0f} mm ({how['lateral_mm_median']:.0f} mm "
+                                      f"sideways) after {how['oracle_steps_median']:.0f} steps)"),
             flush=True)
 
     starts = ([("reset", None)] if reset_row else []) + \
         [(f"d={d:g}cm", HandoverStart(env, task, d / 100.0)) for d in distances_cm] + \
-        [(f"k={k}", HandoverStart(env, task, None, max_steps=int(k))) for k in after_steps]
+        [(f"k={k}", HandoverStart(env, task, None, max_steps=int(k))) for k in after_steps] + \
+        [(f"d={distances_cm[0]:g}cm,off{s:g}cm", HandoverStart(env, task, distances_cm[0] / 100.0, shift_m=s / 100.0))
+         for s in shifts_cm]
     for label, start in starts:
         rollout = make_rollout(start or env, lp.cfg, ecfg, lp.stats, compute=lp.compute)
         reached, diag = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
@@ -114,9 +146,10 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
         if start is not None:
             rec = handover_record(start, resets)
             row["handover"] = {"distance_cm": None if start.distance_m is None else start.distance_m * 100,
-                               "max_steps": start.max_steps,
+                               "max_steps": start.max_steps, "shift_cm": start.shift_m * 100,
                                "grasped_before_share": float(np.mean(rec["grasped_before"])),
                                "distance_mm_median": float(np.median(rec["distance_m"]) * 1e3),
+                               "lateral_mm_median": float(np.median(rec["lateral_m"]) * 1e3),
                                "oracle_steps_median": float(np.median(rec["oracle_steps"])),
                                "grasped_before": np.asarray(rec["grasped_before"]).astype(int).tolist()}
         report(label, row)
@@ -135,6 +168,8 @@ def main(argv=None):
                    help="handover distances (cm), each a row")
     p.add_argument("--after-steps", nargs="*", type=int, default=[], metavar="K",
                    help="also rows handed over after the oracle's first K control steps")
+    p.add_argument("--shifts", nargs="*", type=float, default=[], metavar="CM",
+                   help="also rows handed over at the first of --distances from S cm beside the oracle's path")
     p.add_argument("--no-reset", action="store_true", help="skip the row without a handover")
     add_episode_args(p)
     p.add_argument("--no-oracle", action="store_true", help="skip the scripted controller's row")
@@ -144,12 +179,14 @@ def main(argv=None):
         p.error("--episodes, --batch and --exec-steps must be >= 1, --exec-steps-held >= 0")
     if any(not d > 0 for d in a.distances):
         p.error(f"--distances {a.distances}: each must be > 0 (cm)")
+    if any(not s >= 0 for s in a.shifts) or (a.shifts and not a.distances):
+        p.error(f"--shifts {a.shifts}: each must be >= 0 (cm), with at least one --distances to hand over at")
     if any(k < 0 for k in a.after_steps):
         p.error(f"--after-steps {a.after_steps}: each must be >= 0")
     from train.main import held_budget
     out = handover(a.model, a.task, a.distances, a.episodes, a.batch, a.seed, a.exec_steps,
                    held_budget(a.exec_steps, a.exec_steps_held, None), oracle=not a.no_oracle,
-                   after_steps=a.after_steps, reset_row=not a.no_reset)
+                   after_steps=a.after_steps, reset_row=not a.no_reset, shifts_cm=a.shifts)
     write_json(a.json, out)
 
 
