@@ -93,13 +93,23 @@ def paired_difference(a, b, resamples: int = RESAMPLES, seed: int = 0) -> dict:
     return out
 
 
-def eval_physics(path: str) -> dict:
-    """{task: physics revision} of a `train.main eval` eval.json (its first model); None for a task whose summaries
-    predate the record (their revision is not known)."""
+def first_eval_tasks(path: str) -> dict:
+    """{task: {mode: summary}} of the first model of a `train.main eval` eval.json, or of a `scripts/gpu_eval.sh`
+    eval_all.json ({task: that task's eval.json}, one process per task: their tasks merged)."""
     import json
     with open(path) as f:
-        ev = json.load(f)["evals"][0]
-    return {task: next(iter(modes.values()), {}).get("physics") for task, modes in ev["tasks"].items()}
+        ev = json.load(f)
+    if "evals" in ev:
+        return ev["evals"][0]["tasks"]
+    if ev and all(isinstance(v, dict) and "evals" in v for v in ev.values()):
+        return {t: modes for v in ev.values() for t, modes in v["evals"][0]["tasks"].items()}
+    raise ValueError(f"{path}: neither a train.main eval.json ('evals') nor a gpu_eval.sh eval_all.json")
+
+
+def eval_physics(path: str) -> dict:
+    """{task: physics revision} of an eval (`first_eval_tasks`); None for a task whose summaries predate the record
+    (their revision is not known)."""
+    return {task: next(iter(modes.values()), {}).get("physics") for task, modes in first_eval_tasks(path).items()}
 
 
 def physics_mismatch(a: dict, b: dict) -> dict:
@@ -109,13 +119,10 @@ def physics_mismatch(a: dict, b: dict) -> dict:
 
 
 def eval_outcomes(path: str) -> dict:
-    """{(task, mode, stage name): [N] bool} of a `train.main eval` eval.json (its first model), from each summary's
+    """{(task, mode, stage name): [N] bool} of an eval (`first_eval_tasks`: its first model), from each summary's
     per-episode `stages_reached`."""
-    import json
-    with open(path) as f:
-        ev = json.load(f)["evals"][0]
     out = {}
-    for task, modes in ev["tasks"].items():
+    for task, modes in first_eval_tasks(path).items():
         for mode, summ in modes.items():
             if "stages_reached" not in summ:
                 raise ValueError(f"{path}: {task}/{mode} has no per-episode outcomes (an eval from before they were "
@@ -131,7 +138,7 @@ def main(argv=None) -> int:
     import json
     p = argparse.ArgumentParser(prog="python -m train.paired", description="A - B on the same episodes, per task and "
                                 "sub-stage: rates, the paired bootstrap 95% interval and McNemar's exact p")
-    p.add_argument("a", help="eval.json of A (train.main eval)")
+    p.add_argument("a", help="eval.json of A (train.main eval; or a scripts/gpu_eval.sh eval_all.json)")
     p.add_argument("b", help="eval.json of B, the same episodes")
     p.add_argument("--json", default=None)
     p.add_argument("--across-physics", action="store_true", help="pair a task's episodes across a revision of its "
