@@ -469,3 +469,18 @@ def test_demos_of_a_revised_physics_make_another_recipe(tmp_path, capsys):
         with pytest.raises(SystemExit):
             paper.parse_args(["table2", "--run", run, "--demo-physics", *bad])
         assert "--demo-physics" in capsys.readouterr().err
+
+
+def test_cells_are_keyed_by_the_pretrained_checkpoints_bytes(tmp_path):
+    """A given --pretrained is named by its arrays' hash: the same path holding another checkpoint (the shipped one
+    replaced) gives other cells, so a run never reuses cells of the weights it no longer starts from."""
+    run, pre = str(tmp_path / "run"), str(tmp_path / "pre")
+    cell = paper.Job("eval", Model("finetune", "Ex3"), 0, "stamp", Condition())
+
+    def path_with(values):
+        shutil.rmtree(pre, ignore_errors=True)
+        checkpoint.save(os.path.join(pre, "ckpt"), 10, {"w": np.asarray(values, np.float32)}, {"note": "fake"})
+        return paper.Runner(paper.parse_args(["table2", "--run", run, "--pretrained", pre])).result_path(cell)
+    first = path_with([1.0, 2.0])
+    assert path_with([1.0, 2.0]) == first  # the same bytes: the same cell
+    assert path_with([1.0, 3.0]) != first

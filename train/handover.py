@@ -20,7 +20,11 @@ so they pair, and each row's handover is the same oracle trajectory cut at anoth
 
 Each handover row also records how it was handed over: the share of episodes whose oracle already finished the
 first sub-stage before it came within D (that row's grasp is then the oracle's), and the median distance and
-oracle steps at the handover.
+oracle steps at the handover. `--classify` adds, per row, where the policy's episodes went (`failure_modes.classify`:
+the closest approach to the named object, its x-y part, per class) and what the slow stream reads at the handover
+(`handover_readout`: the privileged probe's error on the named object's position, in mm, and its x-y part), so an
+off-path row tells a policy that sees the offset and does not correct it (readout right, misses as far off as the
+start) from one that does not see it.
 
     python -m train.handover --model checkpoints/vanilla_sim_small --task pick_place --distances 10 6 3 \
         --episodes 200 --json docs/data/learn/handover_pick_place.json
@@ -103,9 +107,28 @@ def handover_record(start: HandoverStart, resets) -> dict:
     return jax.device_get(jax.jit(jax.vmap(one))(resets))
 
 
+def handover_readout(lp, start: HandoverStart, resets) -> dict:
+    """The privileged probe's readout at the handed-over states of reset keys `[N]`: {"object_mm": [N] the error on
+    the named object's xyz, "object_xy_mm": [N] its x-y part} (the policy's slow stream on that state's images and
+    instruction, the probe of `cfg.aux_privileged`; the truth is the state's `obs["privileged"]`)."""
+    import jax
+    import jax.numpy as jnp
+    from train.image_sensitivity import probe_error
+    from train.normalization import normalize
+    stats = lp.stats
+
+    def one(key):
+        obs = start.run(key)[0].obs
+        slow = {"images": obs["images"][None], "instruction": obs["instruction"][None]}
+        target = normalize(obs["privileged"], stats.privileged_mean, stats.privileged_std)[None]
+        err = probe_error(lp.params, slow, target, lp.cfg, stats.privileged_std)[0]  # [P] metres
+        return {"object_mm": 1e3 * jnp.linalg.norm(err[:3]), "object_xy_mm": 1e3 * jnp.linalg.norm(err[:2])}
+    return jax.device_get(jax.jit(jax.vmap(one))(resets))
+
+
 def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: int = 100, seed: int = 1000,
              exec_steps: int = 16, exec_steps_held: int | None = DEFAULT_HELD, oracle: bool = True,
-             after_steps=(), reset_row: bool = True, shifts_cm=()) -> dict:
+             after_steps=(), reset_row: bool = True, shifts_cm=(), classify_rows: bool = False) -> dict:
     """The rows of the module docstring for the checkpoint at `model` on `task`'s `episodes` eval episodes (eval
     seed `seed`; the chunk schedule of `train.main eval`: `exec_steps` free, `exec_steps_held` holding)."""
     import jax
@@ -114,6 +137,7 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
     import envs_mjx
     from envs_mjx.rollout import episode
     from train.evaluate import EvalConfig, episode_keys, make_rollout, run_episodes, summarize, task_salt
+    from train.failure_modes import classify
     from train.trainer import load_policy
 
     lp = load_policy(model)
@@ -131,7 +155,11 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
             f"{s['name']} {s['rate']:.3f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]" for s in row["stages"])
             + ("" if how is None else f"  (oracle grasped first {how['grasped_before_share']:.2f}, "
                                       f"{how['distance_mm_median']:.0f} mm ({how['lateral_mm_median']:.0f} mm "
-                                      f"sideways) after {how['oracle_steps_median']:.0f} steps)"),
+                                      f"sideways) after {how['oracle_steps_median']:.0f} steps)")
+            + ("" if "classes" not in row else "  misses' closest x-y {} mm".format(
+                row["classes"]["reached_none"]["xy_mm_median"]))
+            + ("" if "readout" not in row else "  probe at the handover {:.0f} mm (x-y {:.0f})".format(
+                row["readout"]["object_mm_median"], row["readout"]["object_xy_mm_median"])),
             flush=True)
 
     starts = ([("reset", None)] if reset_row else []) + \
@@ -140,9 +168,16 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
         [(f"d={distances_cm[0]:g}cm,off{s:g}cm", HandoverStart(env, task, distances_cm[0] / 100.0, shift_m=s / 100.0))
          for s in shifts_cm]
     for label, start in starts:
-        rollout = make_rollout(start or env, lp.cfg, ecfg, lp.stats, compute=lp.compute)
-        reached, diag = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
+        rollout = make_rollout(start or env, lp.cfg, ecfg, lp.stats, compute=lp.compute,
+                               probe=make_probe(env, task) if classify_rows else None)
+        reached, diag, *trace = run_episodes(rollout, lp.params, task_salt(task), ecfg, keep=1.0)
         row = summarize(reached, env.stage_names, diag)
+        if classify_rows:
+            tr = trace[0]
+            row["classes"] = classify(reached[:, 0], tr["pads"], tr["cands"], tr["target"][:, 0])
+            if start is not None and lp.cfg.aux_privileged:
+                read = handover_readout(lp, start, resets)
+                row["readout"] = {k + "_median": float(np.median(v)) for k, v in read.items()}
         if start is not None:
             rec = handover_record(start, resets)
             row["handover"] = {"distance_cm": None if start.distance_m is None else start.distance_m * 100,
@@ -171,6 +206,8 @@ def main(argv=None):
     p.add_argument("--shifts", nargs="*", type=float, default=[], metavar="CM",
                    help="also rows handed over at the first of --distances from S cm beside the oracle's path")
     p.add_argument("--no-reset", action="store_true", help="skip the row without a handover")
+    p.add_argument("--classify", action="store_true", help="also where each row's episodes went (failure classes) "
+                   "and the privileged probe's readout at the handover")
     add_episode_args(p)
     p.add_argument("--no-oracle", action="store_true", help="skip the scripted controller's row")
     p.add_argument("--json", default=None)
@@ -186,7 +223,8 @@ def main(argv=None):
     from train.main import held_budget
     out = handover(a.model, a.task, a.distances, a.episodes, a.batch, a.seed, a.exec_steps,
                    held_budget(a.exec_steps, a.exec_steps_held, None), oracle=not a.no_oracle,
-                   after_steps=a.after_steps, reset_row=not a.no_reset, shifts_cm=a.shifts)
+                   after_steps=a.after_steps, reset_row=not a.no_reset, shifts_cm=a.shifts,
+                   classify_rows=a.classify)
     write_json(a.json, out)
 
 

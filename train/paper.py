@@ -179,6 +179,18 @@ def condition_tag(c: Condition) -> str:
     return f"{c.start}_{c.touch}" + (f"_noise{c.sensor_noise:g}" if c.sensor_noise else "")
 
 
+
+def pretrained_sha256(path: str) -> str:
+    """The arrays' sha256 of the checkpoint at `path` (a checkpoint folder, or a stage / export folder: its latest),
+    None where there is none yet (a stage folder still to be trained: its cells are keyed by the path alone)."""
+    from train import checkpoint
+    ckpt = path
+    if os.path.isdir(os.path.join(path, "ckpt")):
+        ckpt = checkpoint.latest(os.path.join(path, "ckpt"))
+    elif not os.path.isfile(os.path.join(path, "meta.json")):
+        ckpt = checkpoint.latest(path)
+    return None if ckpt is None else checkpoint.read_meta(ckpt)["sha256"]
+
 class Runner:
     """Does the jobs for real: `train.main` stages, `train_baseline`, closed-loop episodes, the attention measure."""
 
@@ -230,6 +242,9 @@ class Runner:
         a = self.args  # what the run folder makes is named by its settings, not its path: the same in any folder
         return {"config": a.config,
                 "pretrained": a.pretrained or f"made in the run folder: {self.steps['pretrain']} steps",
+                # a given checkpoint is an input, named by its bytes: a path that holds another one (the shipped
+                # checkpoint replaced) makes new cells
+                **({"pretrained_sha256": pretrained_sha256(a.pretrained)} if a.pretrained else {}),
                 "demos": a.demos or f"made in the run folder: {a.demo_episodes} episodes per task",
                 "batch": a.batch, "train_args": a.train_args, "steps": self.steps[model.kind],
                 # demos of a revised task's physics make another recipe (none revised: the key of before)
