@@ -14,6 +14,8 @@
 #          may take)
 #   dart   the recipe on DART demos (envs_mjx/dart.py: a smooth random offset of DART_SIGMA = 0.01 m std on each arm's
 #          executed position, the oracle's clean command recorded; RUN/demosdart, made only when dart is in ROWS)
+#   widedart the wide slow stream on the DART demos (the shipped checkpoint's slow stream since 2026-12-22: against
+#          `wide`, DART alone changes)
 #   approach the recipe co-trained on grounding scenes half at reset, half of the approach (envs_mjx.scenes --along
 #          mixed: the reaching gripper placed near its target; RUN/scenesmixed, made only when approach is in ROWS)
 #   kp     --set keypoints=16                  (16 spatial-softmax keypoints per camera added to its tokens)
@@ -46,7 +48,7 @@ row_args() {
     noema) echo "--ema 0" ;;
     state) echo "--state-noise 0.1" ;;
     perstep) echo "--action-norm chunk_step" ;;
-    wide) echo "--set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6" ;;
+    wide|widedart) echo "--set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6" ;;
     kp) echo "--set keypoints=16" ;;
     px64) echo "--set image_size=64 patch_size=16" ;;
     *) echo "unknown row $1" >&2; return 1 ;;
@@ -56,8 +58,8 @@ for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
 px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera size (px)
 sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
-demos_of() { [ "$1" = dart ] && echo "$RUN/demosdart" || echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
-DART=""; case " $ROWS " in *" dart "*) DART=1 ;; esac
+demos_of() { case "$1" in dart|widedart) echo "$RUN/demosdart"; return ;; esac; echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
+DART=""; case " $ROWS " in *" dart "*|*" widedart "*) DART=1 ;; esac
 scenes_of() { [ "$1" = approach ] && echo "$RUN/scenesmixed" || echo "$RUN/scenes$(sfx "$(px_of "$1")")"; }  # its scenes
 MIXED=""; case " $ROWS " in *" approach "*) MIXED=1 ;; esac
 if [ -z "${EVAL_ONLY:-}" ]; then

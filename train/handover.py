@@ -156,8 +156,8 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
             + ("" if how is None else f"  (oracle grasped first {how['grasped_before_share']:.2f}, "
                                       f"{how['distance_mm_median']:.0f} mm ({how['lateral_mm_median']:.0f} mm "
                                       f"sideways) after {how['oracle_steps_median']:.0f} steps)")
-            + ("" if "classes" not in row else "  misses' closest x-y {} mm".format(
-                row["classes"]["reached_none"]["xy_mm_median"]))
+            + ("" if "classes" not in row or row["classes"]["reached_none"]["xy_mm_median"] is None else
+               "  misses' closest x-y {:.0f} mm".format(row["classes"]["reached_none"]["xy_mm_median"]))
             + ("" if "readout" not in row else "  probe at the handover {:.0f} mm (x-y {:.0f})".format(
                 row["readout"]["object_mm_median"], row["readout"]["object_xy_mm_median"])),
             flush=True)

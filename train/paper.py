@@ -180,6 +180,20 @@ def condition_tag(c: Condition) -> str:
 
 
 
+# The checkpoint shipped until 2026-12-22 (the 66k): every committed cell was made from it (or, before 2026-12-17, from
+# the 36k one at the same path), and their keys name it by its path, as the keys did then.
+LEGACY_PRETRAINED = {"45d7161272eb269544871e94dd5a2fec1da2a627aa8cf4640cd79dd40eb081d2": "checkpoints/vanilla_sim_small"}
+
+
+def pretrained_key(path: str) -> str:
+    """How a given pretrained checkpoint enters the cells' key: by its bytes (the arrays' sha256), wherever it sits, so
+    the same path holding another checkpoint (the shipped one replaced) makes new cells; the legacy checkpoint by the
+    path its cells were keyed with (`LEGACY_PRETRAINED`: `git show` it into any folder and its cells are found); a
+    folder with no checkpoint yet by its path."""
+    sha = pretrained_sha256(path)
+    return path if sha is None else LEGACY_PRETRAINED.get(sha, sha)
+
+
 def pretrained_sha256(path: str) -> str:
     """The arrays' sha256 of the checkpoint at `path` (a checkpoint folder, or a stage / export folder: its latest),
     None where there is none yet (a stage folder still to be trained: its cells are keyed by the path alone)."""
@@ -241,10 +255,8 @@ class Runner:
         checkpoints. The checkpoint that was evaluated is recorded in the cell ("checkpoint")."""
         a = self.args  # what the run folder makes is named by its settings, not its path: the same in any folder
         return {"config": a.config,
-                "pretrained": a.pretrained or f"made in the run folder: {self.steps['pretrain']} steps",
-                # a given checkpoint is an input, named by its bytes: a path that holds another one (the shipped
-                # checkpoint replaced) makes new cells
-                **({"pretrained_sha256": pretrained_sha256(a.pretrained)} if a.pretrained else {}),
+                "pretrained": pretrained_key(a.pretrained) if a.pretrained else
+                f"made in the run folder: {self.steps['pretrain']} steps",
                 "demos": a.demos or f"made in the run folder: {a.demo_episodes} episodes per task",
                 "batch": a.batch, "train_args": a.train_args, "steps": self.steps[model.kind],
                 # demos of a revised task's physics make another recipe (none revised: the key of before)
