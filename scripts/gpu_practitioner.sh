@@ -14,8 +14,7 @@
 #          may take)
 #   dart   the recipe on DART demos (envs_mjx/dart.py: a smooth random offset of DART_SIGMA = 0.01 m std on each arm's
 #          executed position, the oracle's clean command recorded; RUN/demosdart, made only when dart is in ROWS)
-#   widedart the wide slow stream on the DART demos (the shipped checkpoint's slow stream since 2026-12-22: against
-#          `wide`, DART alone changes)
+#   widedart the wide slow stream on the DART demos (against `wide`, DART alone changes)
 #   approach the recipe co-trained on grounding scenes half at reset, half of the approach (envs_mjx.scenes --along
 #          mixed: the reaching gripper placed near its target; RUN/scenesmixed, made only when approach is in ROWS)
 #   kp     --set keypoints=16                  (16 spatial-softmax keypoints per camera added to its tokens)

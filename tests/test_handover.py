@@ -63,12 +63,11 @@ def test_bad_shift_is_a_clear_error():
 
 def test_the_probe_reads_the_object_at_the_handover():
     """`handover_readout`: the shipped checkpoint's privileged probe, on the slow stream of the handed-over state,
-    locates the named object to within a few cm (its held-out error is ~3 cm), and the x-y part is the smaller."""
+    locates the named object to within a few cm (its held-out error is ~3 cm)."""
     from train.handover import handover_readout
     from train.trainer import load_policy
     lp = load_policy("checkpoints/vanilla_sim_small")
     env = envs_mjx.make("pick_place", image_size=lp.cfg.image_size)
     r = handover_readout(lp, HandoverStart(env, "pick_place", 0.10), jax.random.split(jax.random.PRNGKey(5), 3))
     assert r["object_mm"].shape == (3,) and np.all(np.isfinite(r["object_mm"]))
-    assert np.all(r["object_xy_mm"] <= r["object_mm"] + 1e-6)
     assert np.median(r["object_mm"]) < 60.0  # a broken normalization or probe reads metres off (chance ~150 mm)

@@ -97,6 +97,25 @@ def test_eval_summaries_keep_per_episode_outcomes_that_pair(tmp_path):
         eval_outcomes(str(tmp_path / "old.json"))
 
 
+def test_gpu_eval_all_json_pairs_as_its_tasks_evals(tmp_path):
+    """scripts/gpu_eval.sh's eval_all.json ({task: that task's eval.json}) reads as one eval of all its tasks."""
+    import json
+
+    from train.evaluate import summarize
+    from train.paired import eval_outcomes, first_eval_tasks
+
+    one = lambda task, reached: {"evals": [{"tasks": {task: {"none": summarize(np.array(reached), ["grasp"], {})}}}]}
+    path = tmp_path / "eval_all.json"
+    path.write_text(json.dumps({"stamp": one("stamp", [[1], [0]]), "pick_place": one("pick_place", [[0], [0]])}))
+    assert sorted(first_eval_tasks(str(path))) == ["pick_place", "stamp"]
+    out = eval_outcomes(str(path))
+    np.testing.assert_array_equal(out[("stamp", "none", "grasp")], [True, False])
+    np.testing.assert_array_equal(out[("pick_place", "none", "grasp")], [False, False])
+    (tmp_path / "bad.json").write_text(json.dumps({"stamp": {"rows": []}}))
+    with pytest.raises(ValueError, match="eval_all"):
+        first_eval_tasks(str(tmp_path / "bad.json"))
+
+
 def test_evals_under_different_physics_revisions_are_not_paired_unless_asked(tmp_path, capsys):
     import json
 

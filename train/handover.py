@@ -15,16 +15,16 @@ so they pair, and each row's handover is the same oracle trajectory cut at anoth
   - `d=D cm, off S cm` (`--shifts S`): handed over at D (the first of `--distances`) from off the oracle's path:
     while it drives, the env executes its command moved S cm sideways (in x-y, a direction drawn per episode from
     the reset's rng), so the policy starts S cm beside where the oracle would be, as its own misses are. A policy
-    that grasps from there corrects a lateral error it sees; one that misses from there never learnt to (the demos
-    never leave the oracle's path).
+    that grasps from there corrects a lateral error; one that misses from there does not, for want of a readout of
+    the offset or of a correction it never learnt (the demos never leave the oracle's path): `--classify` and a
+    policy trained on corrections (DART demos) tell which.
 
 Each handover row also records how it was handed over: the share of episodes whose oracle already finished the
 first sub-stage before it came within D (that row's grasp is then the oracle's), and the median distance and
 oracle steps at the handover. `--classify` adds, per row, where the policy's episodes went (`failure_modes.classify`:
 the closest approach to the named object, its x-y part, per class) and what the slow stream reads at the handover
-(`handover_readout`: the privileged probe's error on the named object's position, in mm, and its x-y part), so an
-off-path row tells a policy that sees the offset and does not correct it (readout right, misses as far off as the
-start) from one that does not see it.
+(`handover_readout`: the privileged probe's error on the named object's position, in mm, and its x-y part): whether
+the misses moved towards the object at all, and how precisely the slow tokens locate it there.
 
     python -m train.handover --model checkpoints/vanilla_sim_small --task pick_place --distances 10 6 3 \
         --episodes 200 --json docs/data/learn/handover_pick_place.json
