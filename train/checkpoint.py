@@ -99,6 +99,14 @@ def latest(directory: str) -> str | None:
     return os.path.join(directory, max(steps)[1]) if steps else None
 
 
+def resolve(path: str) -> str | None:
+    """The checkpoint a model path names: `path` itself when it holds a meta.json, else the latest under it or under
+    its `ckpt/` (a stage or export folder); None where there is none."""
+    if os.path.isdir(os.path.join(path, "ckpt")):
+        path = os.path.join(path, "ckpt")
+    return path if os.path.exists(os.path.join(path, "meta.json")) else latest(path)
+
+
 class _Extra(dict):
     """`meta["extra"]`: a key that is not there raises CheckpointError naming it (loaders index it directly)."""
 

@@ -94,36 +94,39 @@ class HandoverStart(ScriptedStart):
         return (self.distance(state) < self.distance_m) | (state.stage >= 1)
 
 
-def handover_record(start: HandoverStart, resets) -> dict:
+def handover_record(start: HandoverStart, resets, lp=None) -> dict:
     """For reset keys `[N]`, how `start` hands over: {"grasped_before": [N] bool (the oracle finished the first
     sub-stage first: the policy then starts holding), "distance_m": [N], "lateral_m": [N] (its x-y part),
-    "oracle_steps": [N]}."""
+    "oracle_steps": [N]}; with a loaded policy `lp` also `probe_readout`'s fields at the handed-over states (one
+    pass of the oracle's loop for both)."""
     import jax
 
     def one(key):
         state, steps = start.run(key)
-        return {"grasped_before": state.stage >= 1, "distance_m": start.distance(state),
-                "lateral_m": start.lateral(state), "oracle_steps": steps}
+        out = {"grasped_before": state.stage >= 1, "distance_m": start.distance(state),
+               "lateral_m": start.lateral(state), "oracle_steps": steps}
+        return out if lp is None else {**out, **probe_readout(lp, state.obs)}
     return jax.device_get(jax.jit(jax.vmap(one))(resets))
 
 
-def handover_readout(lp, start: HandoverStart, resets) -> dict:
-    """The privileged probe's readout at the handed-over states of reset keys `[N]`: {"object_mm": [N] the error on
-    the named object's xyz, "object_xy_mm": [N] its x-y part} (the policy's slow stream on that state's images and
-    instruction, the probe of `cfg.aux_privileged`; the truth is the state's `obs["privileged"]`)."""
-    import jax
+def probe_readout(lp, obs) -> dict:
+    """The privileged probe's readout of one observation (jittable): {"object_mm": the error on the named object's
+    xyz, "object_xy_mm": its x-y part} (the policy's slow stream on its images and instruction, the probe of
+    `cfg.aux_privileged`; the truth is `obs["privileged"]`)."""
     import jax.numpy as jnp
     from train.image_sensitivity import probe_error
     from train.normalization import normalize
     stats = lp.stats
+    slow = {"images": obs["images"][None], "instruction": obs["instruction"][None]}
+    target = normalize(obs["privileged"], stats.privileged_mean, stats.privileged_std)[None]
+    err = probe_error(lp.params, slow, target, lp.cfg, stats.privileged_std)[0]  # [P] metres
+    return {"object_mm": 1e3 * jnp.linalg.norm(err[:3]), "object_xy_mm": 1e3 * jnp.linalg.norm(err[:2])}
 
-    def one(key):
-        obs = start.run(key)[0].obs
-        slow = {"images": obs["images"][None], "instruction": obs["instruction"][None]}
-        target = normalize(obs["privileged"], stats.privileged_mean, stats.privileged_std)[None]
-        err = probe_error(lp.params, slow, target, lp.cfg, stats.privileged_std)[0]  # [P] metres
-        return {"object_mm": 1e3 * jnp.linalg.norm(err[:3]), "object_xy_mm": 1e3 * jnp.linalg.norm(err[:2])}
-    return jax.device_get(jax.jit(jax.vmap(one))(resets))
+
+def handover_readout(lp, start: HandoverStart, resets) -> dict:
+    """`probe_readout` at the handed-over states of reset keys `[N]`: {"object_mm": [N], "object_xy_mm": [N]}."""
+    rec = handover_record(start, resets, lp)
+    return {k: rec[k] for k in ("object_mm", "object_xy_mm")}
 
 
 def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: int = 100, seed: int = 1000,
@@ -175,11 +178,11 @@ def handover(model: str, task: str, distances_cm, episodes: int = 200, batch: in
         if classify_rows:
             tr = trace[0]
             row["classes"] = classify(reached[:, 0], tr["pads"], tr["cands"], tr["target"][:, 0])
-            if start is not None and lp.cfg.aux_privileged:
-                read = handover_readout(lp, start, resets)
-                row["readout"] = {k + "_median": float(np.median(v)) for k, v in read.items()}
         if start is not None:
-            rec = handover_record(start, resets)
+            read = classify_rows and bool(lp.cfg.aux_privileged)
+            rec = handover_record(start, resets, lp if read else None)
+            if read:
+                row["readout"] = {k + "_median": float(np.median(rec[k])) for k in ("object_mm", "object_xy_mm")}
             row["handover"] = {"distance_cm": None if start.distance_m is None else start.distance_m * 100,
                                "max_steps": start.max_steps, "shift_cm": start.shift_m * 100,
                                "grasped_before_share": float(np.mean(rec["grasped_before"])),

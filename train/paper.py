@@ -179,7 +179,6 @@ def condition_tag(c: Condition) -> str:
     return f"{c.start}_{c.touch}" + (f"_noise{c.sensor_noise:g}" if c.sensor_noise else "")
 
 
-
 # The checkpoint shipped until 2026-12-22 (the 66k): every committed cell was made from it (or, before 2026-12-17, from
 # the 36k one at the same path), and their keys name it by its path, as the keys did then.
 LEGACY_PRETRAINED = {"45d7161272eb269544871e94dd5a2fec1da2a627aa8cf4640cd79dd40eb081d2": "checkpoints/vanilla_sim_small"}
@@ -198,12 +197,9 @@ def pretrained_sha256(path: str) -> str:
     """The arrays' sha256 of the checkpoint at `path` (a checkpoint folder, or a stage / export folder: its latest),
     None where there is none yet (a stage folder still to be trained: its cells are keyed by the path alone)."""
     from train import checkpoint
-    ckpt = path
-    if os.path.isdir(os.path.join(path, "ckpt")):
-        ckpt = checkpoint.latest(os.path.join(path, "ckpt"))
-    elif not os.path.isfile(os.path.join(path, "meta.json")):
-        ckpt = checkpoint.latest(path)
+    ckpt = checkpoint.resolve(path)
     return None if ckpt is None else checkpoint.read_meta(ckpt)["sha256"]
+
 
 class Runner:
     """Does the jobs for real: `train.main` stages, `train_baseline`, closed-loop episodes, the attention measure."""
@@ -223,6 +219,8 @@ class Runner:
                                                           else preset(args.config, "pretrain").steps)}
         self._rollouts: dict = {}
         self.demo_physics = self._demo_physics()
+        # a given checkpoint is never trained here (the pretrain job is done): its key is read once
+        self.pretrained_key = pretrained_key(args.pretrained) if args.pretrained else None
 
     def _demo_physics(self) -> dict:
         """{task: revision} of the physics the demos were (or will be) rolled out in, the revised tasks only
@@ -255,8 +253,7 @@ class Runner:
         checkpoints. The checkpoint that was evaluated is recorded in the cell ("checkpoint")."""
         a = self.args  # what the run folder makes is named by its settings, not its path: the same in any folder
         return {"config": a.config,
-                "pretrained": pretrained_key(a.pretrained) if a.pretrained else
-                f"made in the run folder: {self.steps['pretrain']} steps",
+                "pretrained": self.pretrained_key or f"made in the run folder: {self.steps['pretrain']} steps",
                 "demos": a.demos or f"made in the run folder: {a.demo_episodes} episodes per task",
                 "batch": a.batch, "train_args": a.train_args, "steps": self.steps[model.kind],
                 # demos of a revised task's physics make another recipe (none revised: the key of before)

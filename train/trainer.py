@@ -72,13 +72,10 @@ def load_policy(path: str, weights: str = "auto") -> LoadedPolicy:
     """
     if weights not in WEIGHTS:
         raise ValueError(f"weights={weights!r}: expected one of {WEIGHTS}")
-    if os.path.isdir(os.path.join(path, "ckpt")):
-        path = os.path.join(path, "ckpt")
-    if not os.path.exists(os.path.join(path, "meta.json")):
-        found = checkpoint.latest(path)
-        if found is None:
-            raise checkpoint.CheckpointError(f"no checkpoint under {path}")
-        path = found
+    found = checkpoint.resolve(path)
+    if found is None:
+        raise checkpoint.CheckpointError(f"no checkpoint under {path}")
+    path = found
     meta = checkpoint.read_meta(path)
     cfg = policy.config_from_json(meta["extra"]["model_config"])
     template = jax.eval_shape(lambda: policy.init_params(jax.random.PRNGKey(0), cfg))
