@@ -50,8 +50,11 @@ def attend_dot_product(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array
     """
     b, s, hq, dh = q.shape
     # a mask of the full query x key shape: cuDNN (JAX 0.11.2, H100) rejects one broadcast over the queries
-    # ("Bias must have same seq length as QKV, got 1 and 800")
-    m = None if mask is None else jnp.broadcast_to(mask[:, None, None, :], (b, 1, s, k.shape[1]))
+    # ("Bias must have same seq length as QKV, got 1 and 800"); and over every head too, for cuDNN: under vmap (the
+    # closed-loop eval's episodes) its batching rule reshapes a batched mask to [B, heads, S, T] and fails on one
+    # broadcast over the heads (JAX 0.11.2: "cannot reshape (200, 1, 1, 64, 64) into (200, 4, 64, 64)")
+    heads = hq if implementation == "cudnn" else 1
+    m = None if mask is None else jnp.broadcast_to(mask[:, None, None, :], (b, heads, s, k.shape[1]))
     out = jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, implementation=implementation)
     return out.reshape(b, s, hq * dh)
 

@@ -176,3 +176,19 @@ def test_a_head_major_cache_is_refused_where_it_cannot_be_read(model):
     bad = head._replace(keys=head.keys.transpose(0, 1, 4, 2, 3))  # token-major keys in a head-major cache
     with pytest.raises(ObservationError, match=r"cache.keys: expected shape \[L=\d+, B=4, \d+, \d+, T\]"):
         policy.fast_stream(params, bad, obs, jax.random.key(1), cfg)
+
+
+def test_the_accuracy_options_on_cpu_leave_out_cudnn_and_refuse_it_by_name():
+    from atvla_jax.bench import serving_accuracy as acc
+
+    assert "bf16 slow cudnn" not in acc.selected(None, "cpu") and "bf16 slow cudnn" in acc.selected(None, "gpu")
+    assert set(acc.selected(["bf16 slow cudnn"], "gpu")) == {"f32", "bf16", "bf16 slow cudnn"}
+    with pytest.raises(SystemExit, match="GPU only"):
+        acc.selected(["bf16 slow cudnn"], "cpu")
+    cfg = config.get("sim_small", adaln_zero=False, expert_layers=1, slow_layers=1, chunk=4)
+    params = policy.init(jax.random.key(0), cfg)
+    result = acc.measure(params, cfg, acc.random_batches(cfg, 2, 2), jax.random.key(1),
+                         acc.selected(["bf16 slow dot_product"]), progress=False)
+    rows = {r["option"]: r["vs"] for r in result["rows"]}
+    # the slow stream's attention as one dot_product_attention call: bf16's rounding, not another model
+    assert rows["bf16 slow dot_product"]["bf16"]["max"] <= 2 * rows["bf16"]["f32"]["max"] + 1e-3

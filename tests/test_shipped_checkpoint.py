@@ -41,3 +41,10 @@ def test_shipped_checkpoint_loads_hash_matches_and_acts():
     assert a.shape == (2, cfg.chunk, cfg.action_dim) and bool(jnp.all(jnp.isfinite(a)))
     b, _ = policy.model.policy_apply(lp.params, {**obs, "images": obs["images"][::-1]}, jax.random.PRNGKey(0), cfg)
     assert float(jnp.max(jnp.abs(a - b))) > 1e-3  # it reads its cameras
+    # served in bf16 (train.main eval --compute dtype=bfloat16): bf16 weights, so its matmuls run in bf16, and the
+    # same actions to bf16's rounding
+    from train.closed_loop import with_compute
+    half = with_compute(lp, ["dtype=bfloat16"])
+    assert {x.dtype for x in jax.tree.leaves(half.params) if jnp.issubdtype(x.dtype, jnp.floating)} == {jnp.dtype(jnp.bfloat16)}
+    c, _ = policy.model.policy_apply(half.params, obs, jax.random.PRNGKey(0), cfg, compute=half.compute)
+    assert c.dtype == jnp.float32 and 0 < float(jnp.max(jnp.abs(a - c))) < 0.5 * float(jnp.max(jnp.abs(a - b)))

@@ -19,12 +19,17 @@ from train.trainer import load_policy
 
 def with_compute(lp, overrides=()):
     """`lp` run with its compute options and the "FIELD=VALUE" `overrides` of `config.Compute` (e.g. `euler_steps=2`,
-    `fuse_expert=true`), its params in the form that compute reads (`serving_params`)."""
+    `fuse_expert=true`, `dtype=bfloat16`), its params in the form that compute reads: cast to its dtype (bf16 weights,
+    as served: f32 weights would promote every bf16 matmul back to f32), then `serving_params`."""
     if not overrides:
         return lp
+    import jax.numpy as jnp
+
+    from atvla_jax.policy import cast_params
     from atvla_jax.serving_params import serving_params
     compute = policy.with_overrides(lp.compute, overrides)
-    return dataclasses.replace(lp, compute=compute, params=serving_params(lp.params, compute))
+    params = lp.params if compute.dtype == lp.compute.dtype else cast_params(lp.params, jnp.dtype(compute.dtype))
+    return dataclasses.replace(lp, compute=compute, params=serving_params(params, compute))
 
 
 def evaluate_models(paths: list[str], tasks: list[str], ecfg: EvalConfig, out: str, *, touch=None,

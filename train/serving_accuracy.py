@@ -61,8 +61,8 @@ def main(argv=None) -> int:
         name = f"student {st.compute.euler_steps or st.cfg.flow_steps} step(s)"
         fields = {"euler_steps": st.compute.euler_steps}
         others = {f"f32 {name}": (st.params, fields), f"bf16 {name}": (st.params, {**fields, "dtype": "bfloat16"})}
-    result = acc.measure(lp.params, lp.cfg, batches, jax.random.key(args.seed + 1), acc.selected(args.options),
-                         others=others)
+    result = acc.measure(lp.params, lp.cfg, batches, jax.random.key(args.seed + 1),
+                         acc.selected(args.options, jax.default_backend()), others=others)
     acc.write_report(result, args.json or "serving_accuracy.json", model=f"{args.model} (step {lp.meta['step']}, "
                      f"{lp.weights} weights, {lp.cfg.name} {lp.cfg.variant})", inputs=inputs)
     return 0

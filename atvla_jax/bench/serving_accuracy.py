@@ -1,10 +1,10 @@
 """What each serving option costs in action accuracy: its actions against the reference sampler's on the same noise.
 
-    python -m atvla_jax.bench.serving_accuracy [--config sim_small] [--obs 256] [--batch 32] [--json PATH]
+    python -m atvla_jax.bench.serving_accuracy [--config sim_small] [--device cpu|gpu] [--obs 256] [--batch 32] [--json PATH]
     python -m train.serving_accuracy --model checkpoints/vanilla_sim_small [--demos runs/acc_demos] ...  (a checkpoint)
 
 Every option (`OPTIONS`: a `config.Compute` each: bf16, the fused expert, int8 weights, fewer Euler steps and
-their combinations) runs `policy.policy_apply` (both streams, the option's compute) on the same observations
+their combinations, the slow stream's attention through `jax.nn.dot_product_attention` or cuDNN (GPU only)) runs `policy.policy_apply` (both streams, the option's compute) on the same observations
 with the same keys, so the same noise, as the two references: f32 with the config's flow steps, and bf16 with
 them. Errors are |actions - reference actions| over every sample, chunk step and action dim, in normalized action
 units: the model's actions are normalized by the training data's per-dim std, so this is the error in units of the
@@ -37,8 +37,11 @@ OPTIONS = {
     "bf16 fused+int8": {"dtype": "bfloat16", "fuse_expert": True, "expert_weights": "int8"},
     "bf16 fused+int8 2 steps": {"dtype": "bfloat16", "fuse_expert": True, "expert_weights": "int8", "euler_steps": 2},
     "bf16 fused+int8 1 step": {"dtype": "bfloat16", "fuse_expert": True, "expert_weights": "int8", "euler_steps": 1},
+    "bf16 slow dot_product": {"dtype": "bfloat16", "slow_attention": "dot_product"},
+    "bf16 slow cudnn": {"dtype": "bfloat16", "slow_attention": "cudnn"},
 }
 REFERENCES = ("f32", "bf16")
+GPU_ONLY = ("bf16 slow cudnn",)  # cuDNN's fused attention: no CPU kernel
 EXECUTED = 4  # chunk steps a closed-loop eval executes by default (train.main --exec-steps)
 
 
@@ -145,26 +148,32 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None)
 
 
-def selected(names) -> dict:
-    """The OPTIONS named (None: all), with both references always."""
-    return OPTIONS if not names else {n: OPTIONS[n] for n in OPTIONS if n in names or n in REFERENCES}
+def selected(names, platform: str = "cpu") -> dict:
+    """The OPTIONS named (None: all that run on `platform`, "cpu" or "gpu"), with both references always. Naming a
+    GPU-only option (`GPU_ONLY`) off the GPU is an error that says so."""
+    off = [n for n in (names or ()) if n in GPU_ONLY and platform != "gpu"]
+    if off:
+        raise SystemExit(f"--options {' '.join(off)}: runs on a GPU only (this process runs on {platform})")
+    return {n: f for n, f in OPTIONS.items()
+            if (n in names or n in REFERENCES if names else platform == "gpu" or n not in GPU_ONLY)}
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m atvla_jax.bench.serving_accuracy", description=__doc__.splitlines()[0])
     p.add_argument("--config", default="sim_small")
     p.add_argument("--variant", default="Ex3")
+    p.add_argument("--device", default="cpu", choices=("cpu", "gpu"), help="where to run (default: %(default)s)")
     add_common_args(p)
     args = p.parse_args(argv)
     import jax
 
-    jax.config.update("jax_platforms", "cpu")
+    jax.config.update("jax_platforms", args.device if args.device == "cpu" else "cuda")
     from atvla_jax import config, policy
 
     cfg = config.get(args.config, variant=args.variant, adaln_zero=False)
     params = policy.init(jax.random.key(args.seed), cfg)
     result = measure(params, cfg, random_batches(cfg, args.obs, args.batch, args.seed), jax.random.key(args.seed + 1),
-                     selected(args.options))
+                     selected(args.options, jax.default_backend()))
     write_report(result, args.json or f"serving_accuracy_{cfg.name}_random.json", model=f"random {cfg.name} "
                  f"{cfg.variant} (adaln_zero=False)", inputs="random observations (bench.timing.random_obs)")
 
