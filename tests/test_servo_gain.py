@@ -30,3 +30,4 @@ def test_bad_input_exits_naming_it():
         servo_gain.main(["--model", "checkpoints/vanilla_sim_small", "--offsets", "-1"])
     with pytest.raises(SystemExit, match="two-arm"):
         servo_gain.servo_gain("checkpoints/vanilla_sim_small", "unzip_bag", episodes=2)
+

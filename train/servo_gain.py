@@ -18,7 +18,7 @@ A policy that reads its images steers with gain near 1 for the offsets the demos
 carry that (`gain_state_only` ~ 0); one that descends where it is has gain ~ 0 at every offset.
 
     python -m train.servo_gain --model checkpoints/vanilla_sim_small --task pick_place --offsets 0 1 2 3 4 \
-        --heights 4 8 --episodes 200 --blind --json docs/data/learn/servo_gain_pick_place_66k.json
+        --heights 4 8 --episodes 200 --blind --json docs/data/learn/servo_gain_pick_place_66k.json [--picture P.png]
 """
 from __future__ import annotations
 
@@ -66,8 +66,43 @@ def chunk_step_xyz(lp, images, instruction, state, key, k: int):
     return decode(actions[0], state, stats)[k, RIGHT_XYZ]
 
 
+def draw_views(env, task: str, reset_key, offsets_cm, height_cm: float, path: str) -> str:
+    """A picture of what the policy is shown: the three cameras (rows: one per offset, the first direction of
+    scene `reset_key`) of the gripper posed `height_cm` above the target, written to `path` (PNG)."""
+    import jax
+    import jax.numpy as jnp
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs_mjx.env import HOME_ACTION
+    from envs_mjx.episode_video import CAMERAS
+    s = env.reset(reset_key)
+    theta = jax.random.uniform(jax.random.fold_in(reset_key, _DIRECTION_SALT), (), maxval=2 * jnp.pi)
+    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    home = jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6])
+    fig, axes = plt.subplots(len(offsets_cm), len(CAMERAS), figsize=(2.2 * len(CAMERAS), 2.2 * len(offsets_cm)),
+                             squeeze=False)
+    for i, o in enumerate(offsets_cm):
+        obs = env.posed_observation(s, posed_pose(home, s.obs["privileged"], o / 100.0 * u, height_cm / 100.0),
+                                    jax.random.fold_in(reset_key, 1))
+        for j, name in enumerate(CAMERAS):
+            ax = axes[i, j]
+            ax.imshow(np.clip(np.asarray(obs["images"][j]), 0, 1), interpolation="nearest")
+            ax.set_xticks([]), ax.set_yticks([])
+            if i == 0:
+                ax.set_title(name, fontsize=9)
+            if j == 0:
+                ax.set_ylabel(f"{o:g} cm beside", fontsize=9)
+    fig.suptitle(f"{task}: the right gripper {height_cm:g} cm above the target", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4, 8), episodes: int = 200,
-               seed: int = 1000, k: int = 15, blind: bool = False, batch: int = 100) -> dict:
+               seed: int = 1000, k: int = 15, blind: bool = False, batch: int = 100, picture: str | None = None) -> dict:
     """The rows of the module docstring: {"rows": [{offset_cm, height_cm, gain_mean, gain_median, steer_share,
     sideways_mm, descent_mm, drift_mm (offset 0: the x-y step's length), [gain_state_only_mean, ...]}], ...}."""
     import jax
@@ -88,6 +123,8 @@ def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4,
         raise SystemExit(f"servo_gain: {task!r} is a two-arm task; the test places the right arm of a one-arm task")
     keys = episode_keys(seed, task_salt(task), episodes, batch)
     home = jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6])
+    if picture:
+        print(f"[servo_gain] wrote {draw_views(env, task, keys[0][1][0], offsets_cm, heights_cm[0], picture)}")
 
     def scene(reset_key, policy_key, offset, height):
         s = env.reset(reset_key)
@@ -144,11 +181,12 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=15, help="the chunk step read (default: the 16th, the last executed)")
     p.add_argument("--blind", action="store_true", help="also the state alone (images of the on-target pose)")
     p.add_argument("--json", default=None)
+    p.add_argument("--picture", default=None, help="PNG of the first scene's camera views at each offset (first height)")
     args = p.parse_args(argv)
     if any(o < 0 for o in args.offsets) or any(h < 0 for h in args.heights):
         raise SystemExit("servo_gain: --offsets and --heights are distances >= 0 (cm)")
     out = servo_gain(args.model, args.task, args.offsets, args.heights, args.episodes, args.seed, args.step,
-                     args.blind, args.batch)
+                     args.blind, args.batch, args.picture)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
