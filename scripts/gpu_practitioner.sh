@@ -8,6 +8,8 @@
 #   shift  --aug-shift 2                       (random shift of each camera image by up to 2 px)
 #   noema  --ema 0                             (no weight EMA: the recipe has 0.999)
 #   state  --state-noise 0.1                   (Gaussian noise on the normalized state, against the copycat shortcut)
+#   sdrop  --state-dropout 0.3                 (a sample's whole state zeroed with p = 0.3: the approach's labels
+#          must then come from the images; train.servo_gain says the policy near the object plans from its state)
 #   perstep --action-norm chunk_step           (action stats per chunk step and dimension, train/normalization.py)
 #   wide   --set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6  (a slow stream of twice the depth and 1.5x
 #          the width: 2.87M params against the recipe's 1.41M, 11 MB in f32, still under the 16 MB a shipped checkpoint
@@ -28,8 +30,8 @@
 # in RUN (the next call on the same warm machine, whose runs/ are kept).
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers; TRAIN_TASKS: fewer of the six).
 # $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
-# eval_<row>.json (gpu_eval.sh's eval_all.json of the row), exports_<k>.tgz (two rows' exported weights each): <= 8 files
-# for four rows.
+# eval_<row>.json (gpu_eval.sh's eval_all.json of the row, with the row's `train.servo_gain` on pick_place under
+# "servo_gain" unless SERVO=0), exports_<k>.tgz (two rows' exported weights each): <= 8 files for four rows.
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
@@ -46,6 +48,7 @@ row_args() {
     shift) echo "--aug-shift 2" ;;
     noema) echo "--ema 0" ;;
     state) echo "--state-noise 0.1" ;;
+    sdrop) echo "--state-dropout 0.3" ;;
     perstep) echo "--action-norm chunk_step" ;;
     wide|widedart) echo "--set slow_layers=4 slow_width=192 slow_heads=6 slow_kv_heads=6" ;;
     kp) echo "--set keypoints=16" ;;
@@ -116,7 +119,11 @@ for r in $ROWS; do  # every row's eval at once: one process per row and task
   [ -d "$RUN/row_$r/pretrain/ckpt" ] || continue
   ( GPU_SETUP_DONE=1 MODEL="$RUN/row_$r/pretrain" OUT="$RUN/evalout_$r" RUN="$RUN/eval_$r" TASKS="${TASKS:-pick_place open_drawer stamp}" \
       EVAL_T="${EVAL_T:-200}" bash scripts/gpu_eval.sh > "$RUN/evalout_$r.log" 2>&1
-    cp "$RUN/evalout_$r/eval_all.json" "$OUT_DIR/eval_$r.json" 2>/dev/null ) &
+    [ "${SERVO:-1}" = 0 ] || timeout "${EVAL_T:-200}" python -m train.servo_gain --model "$RUN/row_$r/pretrain" \
+      --task pick_place --offsets 0 2 4 --heights 8 10 --step 3 --blind --json "$RUN/servo_$r.json" > "$RUN/servo_$r.log" 2>&1
+    python -c "import json, os, sys; e = json.load(open(sys.argv[1])); s = sys.argv[2]
+if os.path.exists(s): e['servo_gain'] = json.load(open(s))
+json.dump(e, open(sys.argv[3], 'w'), indent=1)" "$RUN/evalout_$r/eval_all.json" "$RUN/servo_$r.json" "$OUT_DIR/eval_$r.json" 2>/dev/null ) &
 done
 wait; stamp eval
 for r in $ROWS; do echo "== $r"; tail -3 "$RUN/evalout_$r.log" 2>/dev/null; done

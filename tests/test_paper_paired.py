@@ -108,6 +108,10 @@ def test_gpu_eval_all_json_pairs_as_its_tasks_evals(tmp_path):
     path = tmp_path / "eval_all.json"
     path.write_text(json.dumps({"stamp": one("stamp", [[1], [0]]), "pick_place": one("pick_place", [[0], [0]])}))
     assert sorted(first_eval_tasks(str(path))) == ["pick_place", "stamp"]
+    # scripts/gpu_practitioner.sh adds the row's servo-gain test beside the tasks: not a task
+    with_servo = tmp_path / "eval_servo.json"
+    with_servo.write_text(json.dumps({**json.loads(path.read_text()), "servo_gain": {"rows": []}}))
+    assert sorted(first_eval_tasks(str(with_servo))) == ["pick_place", "stamp"]
     out = eval_outcomes(str(path))
     np.testing.assert_array_equal(out[("stamp", "none", "grasp")], [True, False])
     np.testing.assert_array_equal(out[("pick_place", "none", "grasp")], [False, False])

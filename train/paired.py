@@ -95,12 +95,14 @@ def paired_difference(a, b, resamples: int = RESAMPLES, seed: int = 0) -> dict:
 
 def first_eval_tasks(path: str) -> dict:
     """{task: {mode: summary}} of the first model of a `train.main eval` eval.json, or of a `scripts/gpu_eval.sh`
-    eval_all.json ({task: that task's eval.json}, one process per task: their tasks merged)."""
+    eval_all.json ({task: that task's eval.json}, one process per task: their tasks merged; its "servo_gain", where
+    `scripts/gpu_practitioner.sh` adds the row's `train.servo_gain`, is not a task)."""
     import json
     with open(path) as f:
         ev = json.load(f)
     if "evals" in ev:
         return ev["evals"][0]["tasks"]
+    ev = {k: v for k, v in ev.items() if k != "servo_gain"}
     if ev and all(isinstance(v, dict) and "evals" in v for v in ev.values()):
         return {t: modes for v in ev.values() for t, modes in v["evals"][0]["tasks"].items()}
     raise ValueError(f"{path}: neither a train.main eval.json ('evals') nor a gpu_eval.sh eval_all.json")
