@@ -23,6 +23,10 @@ def test_steer_splits_a_step_towards_across_and_down():
     side = servo_gain.steer(jnp.asarray([-0.8 * 0.02, 0.6 * 0.02, 0.0]), u)  # 2 cm across, none towards
     assert float(side["toward_m"]) == pytest.approx(0, abs=1e-8) and float(side["across_m"]) == pytest.approx(0.02)
     assert float(side["xy_m"]) == pytest.approx(0.02)
+    row = {"offset_cm": 2, "gain_mean": 0.5, "gain_median": 0.4, "steer_share": 0.3, "sideways_mm": 1.0,
+           "descent_mm": 2.0}
+    assert servo_gain.describe(row).startswith("gain +0.50 (median +0.40")
+    assert "state only -0.10" in servo_gain.describe({**row, "gain_state_only_mean": -0.1, "image_effect_mm": 3.0})
 
 
 def test_bad_input_exits_naming_it():

@@ -78,8 +78,7 @@ def draw_views(env, task: str, reset_key, offsets_cm, height_cm: float, path: st
     from envs_mjx.env import HOME_ACTION
     from envs_mjx.episode_video import CAMERAS
     s = env.reset(reset_key)
-    theta = jax.random.uniform(jax.random.fold_in(reset_key, _DIRECTION_SALT), (), maxval=2 * jnp.pi)
-    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    u = direction(reset_key)
     home = jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6])
     fig, axes = plt.subplots(len(offsets_cm), len(CAMERAS), figsize=(2.2 * len(CAMERAS), 2.2 * len(offsets_cm)),
                              squeeze=False)
@@ -101,8 +100,28 @@ def draw_views(env, task: str, reset_key, offsets_cm, height_cm: float, path: st
     return path
 
 
+def describe(row: dict) -> str:
+    """One row of `servo_gain` as a line of text."""
+    if row["offset_cm"] > 0:
+        head = (f"gain {row['gain_mean']:+.2f} (median {row['gain_median']:+.2f}, > 0.5 in {row['steer_share']:.2f})"
+                + (f", state only {row['gain_state_only_mean']:+.2f}, the images move it "
+                   f"{row['image_effect_mm']:.1f} mm" if "image_effect_mm" in row else ""))
+    else:
+        head = f"x-y step {row['xy_step_mm']:.1f} mm"
+    return f"{head}; across {row['sideways_mm']:.1f} mm, down {row['descent_mm']:.1f} mm"
+
+
+def direction(reset_key):
+    """The unit x-y direction `[2]` a scene's gripper is placed along (folded from its reset key)."""
+    import jax
+    import jax.numpy as jnp
+    theta = jax.random.uniform(jax.random.fold_in(reset_key, _DIRECTION_SALT), (), maxval=2 * jnp.pi)
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+
+
 def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4, 8), episodes: int = 200,
-               seed: int = 1000, k: int = 15, blind: bool = False, batch: int = 100, picture: str | None = None) -> dict:
+               seed: int = 1000, k: int = 15, blind: bool = False, batch: int = 100,
+               picture: str | None = None) -> dict:
     """The rows of the module docstring: {"rows": [{offset_cm, height_cm, gain_mean, gain_median, steer_share,
     sideways_mm, descent_mm, drift_mm (offset 0: the x-y step's length), [gain_state_only_mean, ...]}], ...}."""
     import jax
@@ -128,16 +147,16 @@ def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4,
 
     def scene(reset_key, policy_key, offset, height):
         s = env.reset(reset_key)
-        theta = jax.random.uniform(jax.random.fold_in(reset_key, _DIRECTION_SALT), (), maxval=2 * jnp.pi)
-        u = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+        u = direction(reset_key)
         priv = s.obs["privileged"]
         k_obs = jax.random.fold_in(reset_key, 1)
         off = env.posed_observation(s, posed_pose(home, priv, offset * u, height), k_obs)
-        step = chunk_step_xyz(lp, off["images"], off["instruction"], off["state"], policy_key, k) - off["state"][RIGHT_XYZ]
+        here = off["state"][RIGHT_XYZ]
+        step = chunk_step_xyz(lp, off["images"], off["instruction"], off["state"], policy_key, k) - here
         out = steer(step, u)
         if blind:  # the same state, the images of the gripper right above the target
             on = env.posed_observation(s, posed_pose(home, priv, 0.0 * u, height), k_obs)
-            sb = chunk_step_xyz(lp, on["images"], off["instruction"], off["state"], policy_key, k) - off["state"][RIGHT_XYZ]
+            sb = chunk_step_xyz(lp, on["images"], off["instruction"], off["state"], policy_key, k) - here
             out["toward_state_only_m"] = -jnp.dot(sb[:2], u)
             out["image_effect_m"] = jnp.linalg.norm(step - sb)  # how far the images alone move the planned point
         return out
@@ -159,12 +178,7 @@ def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4,
                     row.update(gain_state_only_mean=float(g0.mean()), gain_state_only_median=float(np.median(g0)),
                                image_effect_mm=float(1e3 * res["image_effect_m"].mean()))
             rows.append(row)
-            print(f"[servo_gain] {task} h={h:g}cm offset {o:g}cm: " + (
-                f"gain {row['gain_mean']:+.2f} (median {row['gain_median']:+.2f}, > 0.5 in {row['steer_share']:.2f})"
-                + (f", state only {row['gain_state_only_mean']:+.2f}, the images move it {row['image_effect_mm']:.1f} mm"
-                   if blind else "") if o > 0 else
-                f"x-y step {row['xy_step_mm']:.1f} mm") + f"; across {row['sideways_mm']:.1f} mm, down "
-                f"{row['descent_mm']:.1f} mm", flush=True)
+            print(f"[servo_gain] {task} h={h:g}cm offset {o:g}cm: {describe(row)}", flush=True)
     return {"model": model, "step": lp.meta["step"], "sha256": lp.meta["sha256"], "task": task, "eval_seed": seed,
             "episodes": episodes, "chunk_step": k, "rows": rows}
 
@@ -181,7 +195,8 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=15, help="the chunk step read (default: the 16th, the last executed)")
     p.add_argument("--blind", action="store_true", help="also the state alone (images of the on-target pose)")
     p.add_argument("--json", default=None)
-    p.add_argument("--picture", default=None, help="PNG of the first scene's camera views at each offset (first height)")
+    p.add_argument("--picture", default=None,
+                   help="PNG of the first scene's camera views at each offset (first height)")
     args = p.parse_args(argv)
     if any(o < 0 for o in args.offsets) or any(h < 0 for h in args.heights):
         raise SystemExit("servo_gain: --offsets and --heights are distances >= 0 (cm)")

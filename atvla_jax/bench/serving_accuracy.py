@@ -1,14 +1,16 @@
 """What each serving option costs in action accuracy: its actions against the reference sampler's on the same noise.
 
-    python -m atvla_jax.bench.serving_accuracy [--config sim_small] [--device cpu|gpu] [--obs 256] [--batch 32] [--json PATH]
+    python -m atvla_jax.bench.serving_accuracy [--config sim_small] [--device cpu|gpu] [--obs 256] [--batch 32]
+        [--json PATH]
     python -m train.serving_accuracy --model checkpoints/vanilla_sim_small [--demos runs/acc_demos] ...  (a checkpoint)
 
 Every option (`OPTIONS`: a `config.Compute` each: bf16, the fused expert, int8 weights, fewer Euler steps and
-their combinations, the slow stream's attention through `jax.nn.dot_product_attention` or cuDNN (GPU only)) runs `policy.policy_apply` (both streams, the option's compute) on the same observations
-with the same keys, so the same noise, as the two references: f32 with the config's flow steps, and bf16 with
-them. Errors are |actions - reference actions| over every sample, chunk step and action dim, in normalized action
-units: the model's actions are normalized by the training data's per-dim std, so this is the error in units of the
-action std. Reported per option: max, mean and the mean over the first 4 chunk steps (what an eval executes).
+their combinations, the slow stream's attention through `jax.nn.dot_product_attention` or cuDNN (GPU only)) runs
+`policy.policy_apply` (both streams, the option's compute) on the same observations with the same keys, so the
+same noise, as the two references: f32 with the config's flow steps, and bf16 with them. Errors are |actions -
+reference actions| over every sample, chunk step and action dim, in normalized action units: the model's actions
+are normalized by the training data's per-dim std, so this is the error in units of the action std. Reported per
+option: max, mean and the mean over the first 4 chunk steps (what an eval executes).
 
 This module's CLI uses random weights with non-zero adaLN gates (at adaLN-Zero init every block is the identity
 and no option could err); `train.serving_accuracy` runs the same measure on a checkpoint and demo frames.
@@ -154,8 +156,9 @@ def selected(names, platform: str = "cpu") -> dict:
     off = [n for n in (names or ()) if n in GPU_ONLY and platform != "gpu"]
     if off:
         raise SystemExit(f"--options {' '.join(off)}: runs on a GPU only (this process runs on {platform})")
-    return {n: f for n, f in OPTIONS.items()
-            if (n in names or n in REFERENCES if names else platform == "gpu" or n not in GPU_ONLY)}
+    if names:
+        return {n: f for n, f in OPTIONS.items() if n in names or n in REFERENCES}
+    return {n: f for n, f in OPTIONS.items() if platform == "gpu" or n not in GPU_ONLY}
 
 
 def main(argv=None):
@@ -167,7 +170,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     import jax
 
-    jax.config.update("jax_platforms", args.device if args.device == "cpu" else "cuda")
+    jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda"}[args.device])
     from atvla_jax import config, policy
 
     cfg = config.get(args.config, variant=args.variant, adaln_zero=False)
