@@ -9,7 +9,7 @@
 #  3. serve_bench go1 bf16 batch 1 baseline with the same CUDA-graph flags (the "before" table, same card).
 # Run with: run(command="bash scripts/gpu_serve16.sh", carry=[".whl"]).
 source scripts/gpu_setup.sh || exit 1
-GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+GRAPHS="$CUDA_GRAPH_FLAGS"  # gpu_setup.sh
 LOG=$OUT/serve16.log
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card.txt
 [ "${FS_T:-230}" = 0 ] || timeout ${FS_T:-230} python3 -m atvla_jax.bench.fast_stream_study --config go1 --device gpu \

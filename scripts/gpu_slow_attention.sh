@@ -46,10 +46,9 @@ for c, ts in evals.items():
     for t, e in ts.items():
         print(c, t, [(s["name"], round(s["rate"], 3)) for s in e["evals"][0]["tasks"][t]["none"]["stages"]])
 PY
-F="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 for a in ${SERVE-cudnn einsum}; do
   timeout "${SB_T:-100}" python3 -m atvla_jax.serve_bench --config go1 --device gpu --dtype bf16 --batch 1 --iters 100 \
-    --euler-steps 1 --cache-layout head_major --xla-flags="$F" --slow-attention "$a" --json "$OUT/sb_$a.json" 2>&1 \
+    --euler-steps 1 --cache-layout head_major --xla-flags="$CUDA_GRAPH_FLAGS" --slow-attention "$a" --json "$OUT/sb_$a.json" 2>&1 \
     | grep -v warp | tail -6 >> "$OUT/log.txt"
 done
 tail -40 "$OUT/log.txt"

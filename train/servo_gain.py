@@ -29,8 +29,8 @@ import sys
 import numpy as np
 
 from train.failure_modes import CANDIDATES
+from train.image_sensitivity import RIGHT_POS  # the right arm's x, y, z in the 14-D state / action
 
-RIGHT_XYZ = slice(7, 10)  # the right arm's x, y, z in the 14-D state / action (envs_mjx.env.ARM_AXES x 2)
 _DIRECTION_SALT = 0x5E7  # folds the reset key into each scene's offset direction
 
 
@@ -40,6 +40,19 @@ def posed_pose(home, privileged, offset_xy, height):
     import jax.numpy as jnp
     right = jnp.concatenate([privileged[:2] + offset_xy, privileged[2:3] + height])
     return home.at[1, :3].set(right).at[1, 5].set(jnp.arctan2(privileged[4], privileged[3]))
+
+
+def posed_obs(env, state, reset_key, offset_m, height_m):
+    """The observation of `state`'s scene (the reset of `reset_key`) with the right gripper posed `height_m` above
+    the target and `offset_m` beside it along the scene's `direction` (`posed_pose`; the render's key folded from
+    `reset_key`, so every offset of a scene is rendered alike)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs_mjx.env import HOME_ACTION
+    home = jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6])
+    pose = posed_pose(home, state.obs["privileged"], offset_m * direction(reset_key), height_m)
+    return env.posed_observation(state, pose, jax.random.fold_in(reset_key, 1))
 
 
 def steer(step, u) -> dict:
@@ -63,28 +76,22 @@ def chunk_step_xyz(lp, images, instruction, state, key, k: int):
     actions, _ = policy.fast_stream(lp.params, cache, {"state": normalize(state, stats.state_mean,
                                                                           stats.state_std)[None]},
                                     key, cfg, lp.compute)
-    return decode(actions[0], state, stats)[k, RIGHT_XYZ]
+    return decode(actions[0], state, stats)[k, RIGHT_POS]
 
 
 def draw_views(env, task: str, reset_key, offsets_cm, height_cm: float, path: str) -> str:
     """A picture of what the policy is shown: the three cameras (rows: one per offset, the first direction of
     scene `reset_key`) of the gripper posed `height_cm` above the target, written to `path` (PNG)."""
-    import jax
-    import jax.numpy as jnp
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs_mjx.env import HOME_ACTION
     from envs_mjx.episode_video import CAMERAS
     s = env.reset(reset_key)
-    u = direction(reset_key)
-    home = jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6])
     fig, axes = plt.subplots(len(offsets_cm), len(CAMERAS), figsize=(2.2 * len(CAMERAS), 2.2 * len(offsets_cm)),
                              squeeze=False)
     for i, o in enumerate(offsets_cm):
-        obs = env.posed_observation(s, posed_pose(home, s.obs["privileged"], o / 100.0 * u, height_cm / 100.0),
-                                    jax.random.fold_in(reset_key, 1))
+        obs = posed_obs(env, s, reset_key, o / 100.0, height_cm / 100.0)
         for j, name in enumerate(CAMERAS):
             ax = axes[i, j]
             ax.imshow(np.clip(np.asarray(obs["images"][j]), 0, 1), interpolation="nearest")
@@ -123,12 +130,11 @@ def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4,
                seed: int = 1000, k: int = 15, blind: bool = False, batch: int = 100,
                picture: str | None = None) -> dict:
     """The rows of the module docstring: {"rows": [{offset_cm, height_cm, gain_mean, gain_median, steer_share,
-    sideways_mm, descent_mm, drift_mm (offset 0: the x-y step's length), [gain_state_only_mean, ...]}], ...}."""
+    sideways_mm, descent_mm, xy_step_mm (the x-y step's length), [gain_state_only_mean, ...]}], ...}."""
     import jax
     import jax.numpy as jnp
 
     import envs_mjx
-    from envs_mjx.env import HOME_ACTION
     from train.evaluate import episode_keys, task_salt
     from train.trainer import load_policy
 
@@ -141,21 +147,18 @@ def servo_gain(model: str, task: str, offsets_cm=(0, 1, 2, 3, 4), heights_cm=(4,
     if env.spec.two_arms:
         raise SystemExit(f"servo_gain: {task!r} is a two-arm task; the test places the right arm of a one-arm task")
     keys = episode_keys(seed, task_salt(task), episodes, batch)
-    home = jnp.asarray(HOME_ACTION.reshape(2, 7)[:, :6])
     if picture:
         print(f"[servo_gain] wrote {draw_views(env, task, keys[0][1][0], offsets_cm, heights_cm[0], picture)}")
 
     def scene(reset_key, policy_key, offset, height):
         s = env.reset(reset_key)
         u = direction(reset_key)
-        priv = s.obs["privileged"]
-        k_obs = jax.random.fold_in(reset_key, 1)
-        off = env.posed_observation(s, posed_pose(home, priv, offset * u, height), k_obs)
-        here = off["state"][RIGHT_XYZ]
+        off = posed_obs(env, s, reset_key, offset, height)
+        here = off["state"][RIGHT_POS]
         step = chunk_step_xyz(lp, off["images"], off["instruction"], off["state"], policy_key, k) - here
         out = steer(step, u)
         if blind:  # the same state, the images of the gripper right above the target
-            on = env.posed_observation(s, posed_pose(home, priv, 0.0 * u, height), k_obs)
+            on = posed_obs(env, s, reset_key, 0.0, height)
             sb = chunk_step_xyz(lp, on["images"], off["instruction"], off["state"], policy_key, k) - here
             out["toward_state_only_m"] = -jnp.dot(sb[:2], u)
             out["image_effect_m"] = jnp.linalg.norm(step - sb)  # how far the images alone move the planned point
