@@ -339,7 +339,7 @@ def bar_chart(record: dict, out: str) -> bool:
     rows = -(-len(panels) // cols)
     width = max(len(labels) for _, labels, _ in panels) * (0.4 + 0.18 * n_series)
     fig, axes = plt.subplots(rows, cols, squeeze=False, figsize=(min(16.0, max(6.0, cols * width)), 3.0 * rows + 0.8))
-    colours = plt.get_cmap("tab10").colors
+    colours = plt.get_cmap("tab10" if n_series <= 10 else "tab20").colors  # one colour per series (Table 3 has 11)
     step = 0.8 / n_series
     for ax, (title, labels, series) in zip(axes.ravel(), panels):
         for k, (label, cells) in enumerate(series):
@@ -347,7 +347,7 @@ def bar_chart(record: dict, out: str) -> bool:
             for x, (s, paper) in zip(xs, cells):
                 if s is not None:
                     lo, hi = s["ci95"]
-                    ax.bar(x, s["rate"], step * 0.9, color=colours[k % 10], label=label if x == xs[0] else None)
+                    ax.bar(x, s["rate"], step * 0.9, color=colours[k % len(colours)], label=label if x == xs[0] else None)
                     ax.plot([x, x], [lo, hi], color="k", lw=0.8)
                 if paper is not None:
                     ax.plot([x - step * 0.4, x + step * 0.4], [paper, paper], color="k", lw=2.0)
@@ -358,7 +358,7 @@ def bar_chart(record: dict, out: str) -> bool:
     for ax in axes.ravel()[len(panels):]:
         ax.set_visible(False)
     axes[0][0].set_ylabel("success (bars: ours, 95% Wilson CI;\nblack ticks: the paper)", fontsize=8)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=colours[k % 10]) for k in range(n_series)]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colours[k % len(colours)]) for k in range(n_series)]
     fig.legend(handles, [label for label, _ in panels[0][2]], loc="lower center", ncol=min(n_series, 4), fontsize=7,
                frameon=False)
     fig.suptitle(record["title"], fontsize=9)
