@@ -28,6 +28,8 @@
 # DEMOS (256 per task), SCENES (8192 per task), STEPS (16000), BATCH (128), TASKS (the eval's: pick_place open_drawer
 # stamp, the three that miss item 2), EPISODES (200), BUDGET (580 s for the call), EVAL_T (200 s kept for the eval: four rows' evals in parallel took
 # 197 s on an H100, 2026-12-21), LOAD_T (70 s: each row's compile and loading, past its training budget: 373 s wall for 305 s).
+# EXTRA: train.main pretrain flags added to every row (e.g. EXTRA="--init runs/d32/row_dart15r97 --lr 3e-4": a warm
+# start from a row brought back by an earlier call, carried beside .whl; the row's demos are made again on a fresh machine).
 # EVAL=0 stops after the export (training gets the eval's time); EVAL_ONLY=1 runs only the eval of rows already trained
 # in RUN (the next call on the same warm machine, whose runs/ are kept).
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers; TRAIN_TASKS: fewer of the six).
@@ -102,7 +104,7 @@ for r in $ROWS; do
   # shellcheck disable=SC2046
   python -m train.main pretrain --run "$RUN/row_$r" --demos "$(demos_of "$r")" --tasks $TRAIN_TASKS --steps "${STEPS:-16000}" \
     --batch "${BATCH:-128}" --ckpt-every "${STEPS:-16000}" --max-minutes "$(python -c "print(max($LEFT, 30) / 60)")" \
-    --scenes "$(scenes_of "$r")" $(row_args "$r") --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
+    --scenes "$(scenes_of "$r")" $(row_args "$r") ${EXTRA:-} --no-progress > "$RUN/pretrain_$r.log" 2>&1 &
 done
 wait; stamp pretrain
 for r in $ROWS; do
