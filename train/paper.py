@@ -441,12 +441,14 @@ def collect_cells(table, runner, seeds) -> dict:
     return cells
 
 
-def meta_of(args, runner) -> dict:
+def meta_of(args, runner, table) -> dict:
+    """The setup a table's record states; its baselines' steps only where it has baselines (Table 1)."""
     from train.paper_report import SEEDS_KEY
+    baselines = any(row.model is not None and row.model.kind == "baseline" for row in table.rows)
     return {"config": args.config, "episodes": args.episodes, SEEDS_KEY: list(args.seeds),
             "eval seed": args.eval_seed, "exec_steps": args.exec_steps,
             "horizon": args.horizon or "the task's", "fine-tune steps": runner.steps["finetune"],
-            "baseline steps": runner.steps["baseline"], "pretrained": runner.pretrained,
+            **({"baseline steps": runner.steps["baseline"]} if baselines else {}), "pretrained": runner.pretrained,
             "demos": runner.demos}
 
 
@@ -464,7 +466,7 @@ def write(target: str, args, runner, command: str) -> dict:
         record = paper_report.fig3_aggregate(results, meta)
         return paper_report.write_fig3(record, results, args.doc, args.data, args.img, command)
     table = TABLES[target]
-    record = paper_report.aggregate(table, collect_cells(table, runner, args.seeds), meta_of(args, runner))
+    record = paper_report.aggregate(table, collect_cells(table, runner, args.seeds), meta_of(args, runner, table))
     return paper_report.write_table(record, args.doc, args.data, args.img, command)
 
 
