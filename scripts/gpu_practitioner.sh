@@ -18,6 +18,8 @@
 #          executed position, the oracle's clean command recorded; RUN/demosdart, made only when dart is in ROWS)
 #   dartNN[rMM] the recipe on DART demos at SIGMA = NN mm and per-step correlation 0.MM (default 0.9; dart15r97: 1.5
 #          cm, 0.97, an offset that persists ~33 steps like a policy's aim error; RUN/demosdart15r97): several in one call
+#   dartNN[rMM]s the same DART demos, trained only on those the oracle completed (--successful-demos: at 1.5 cm / 0.97
+#          it fails unzip_bag's contact phase in half of them, wipe_vase's in 16%)
 #   widedart the wide slow stream on the DART demos (against `wide`, DART alone changes)
 #   approach the recipe co-trained on grounding scenes half at reset, half of the approach (envs_mjx.scenes --along
 #          mixed: the reaching gripper placed near its target; RUN/scenesmixed, made only when approach is in ROWS)
@@ -47,6 +49,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timings.txt"; }
 row_args() {
   case "$1" in
+    dart[0-9]*s) echo "--successful-demos" ;;
     base|dart|dart[0-9]*|approach) echo "" ;;
     conv) echo "--set vision_stem=conv" ;;
     shift) echo "--aug-shift 2" ;;
@@ -64,7 +67,7 @@ for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
 px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera size (px)
 sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
-dart_tag() { case "$1" in dart|widedart) echo dart ;; dart[0-9]*) echo "$1" ;; esac; }  # a row's DART demos, if any
+dart_tag() { case "$1" in dart|widedart) echo dart ;; dart[0-9]*s) echo "${1%s}" ;; dart[0-9]*) echo "$1" ;; esac; }  # its DART demos
 dart_noise() {  # a DART demo set's generate flags: dart -> DART_SIGMA; dartNN[rMM] -> NN mm, correlation 0.MM
   [ "$1" = dart ] && { echo "--action-noise ${DART_SIGMA:-0.01}"; return; }
   local t=${1#dart}; local mm=${t%%r*}; local rho=; [ "$t" = "$mm" ] || rho="--action-noise-rho 0.${t#*r}"

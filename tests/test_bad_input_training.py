@@ -91,3 +91,32 @@ def test_time_budget_stops_saves_and_resumes(tmp_path):
     assert os.path.basename(checkpoint.latest(os.path.join(out, "ckpt"))) == "step_0000001"
     state, _ = train_stage(out, cfg, tcfg, ds, sharding.make_mesh(1), progress=False, until=3)
     assert int(state.step) == 3
+
+
+def test_successful_only_keeps_the_episodes_that_reached_every_sub_stage(tmp_path):
+    """`train.dataset.successful_only` (pretrain's --successful-demos) drops the demos whose oracle failed a sub-stage
+    and refuses a task left with none."""
+    from train.dataset import successful_only
+    root = write_synthetic_shards(str(tmp_path / "d"), episodes=4, horizon=10, n_stages=2)
+    with open(os.path.join(root, "manifest.json")) as f:
+        paths = [os.path.join(root, s["file"]) for s in json.load(f)["shards"]]  # stamp's, pick_place's
+
+    def set_stage(path, edit):
+        with np.load(path) as z:
+            arrays = {k: z[k].copy() for k in z.files}
+        edit(arrays["stage"])
+        np.savez(path, **arrays)
+        return arrays
+
+    for path in paths:  # every episode reaches both sub-stages in its last frames
+        set_stage(path, lambda st: st.__setitem__((slice(None), slice(-3, None)), 2))
+    load = lambda: DemoDataset(root, tactile_format=None, extra_fields=("stage",), select=successful_only)  # noqa: E731
+    assert (load().num_episodes, load().num_read) == (8, 8)
+    stamp = set_stage(paths[0], lambda st: st.__setitem__(1, np.minimum(st[1], 1)))  # episode 1 stops after one
+    ds = load()
+    assert (ds.num_episodes, ds.num_read) == (7, 8)
+    kept_states = ds.data["state"][ds.data["task_id"] == 0]
+    assert len(kept_states) == 3 and not any(np.array_equal(s, stamp["state"][1]) for s in kept_states)
+    set_stage(paths[0], lambda st: st.__setitem__(slice(None), 0))  # no stamp episode succeeds
+    with pytest.raises(ValueError, match="no stamp episode reached all its sub-stages"):
+        load()

@@ -45,6 +45,25 @@ def chunk_indices(fast_t: np.ndarray, length: np.ndarray, chunk: int):
     return np.minimum(idx, length[:, None] - 1), mask.astype(np.float32)
 
 
+def successful_only(dataset: "DemoDataset") -> tuple[dict, np.ndarray]:
+    """A `DemoDataset(extra_fields=("stage",), select=successful_only)`: only the episodes whose oracle reached every
+    sub-stage of its task (the most of `stage`, the sub-stages done `[N, T]`, over the valid frames equal to the
+    task's count in the manifest's `stage_names`). Clean demos of the six tasks succeed ~100% and lose nothing; DART
+    demos (`envs_mjx/dart.py`) fail part of their contact phases (unzip_bag at 1.5 cm: half), which a policy would
+    otherwise imitate. Raises if a task keeps no episode."""
+    m = dataset.manifest
+    ids = m.get("task_ids") or {t: i for i, t in enumerate(m["tasks"])}  # synthetic shards number tasks in order
+    names = {int(ids[t]): t for t in dataset.tasks}
+    tid = dataset.data["task_id"]
+    needed = np.array([len(m["stage_names"][names[int(i)]]) for i in tid])
+    valid = np.arange(dataset.data["stage"].shape[1])[None, :] < dataset.length[:, None]
+    ok = np.where(valid, dataset.data["stage"], 0).max(1) >= needed
+    for i, task in names.items():
+        if not ok[tid == i].any():
+            raise ValueError(f"{dataset.root}: no {task} episode reached all its sub-stages; nothing to keep")
+    return {k: v[ok] for k, v in dataset.data.items()}, dataset.length[ok]
+
+
 class DemoDataset:
     """The episodes of the selected tasks, held in host memory (only the fields the model reads)."""
 
@@ -90,6 +109,7 @@ class DemoDataset:
         self.data = {k: np.concatenate(v) for k, v in parts.items()}
         self.length = np.concatenate(lengths).astype(np.int32)  # [N] valid frames per episode
         self.dropped = self._drop_nonfinite()
+        self.num_read = len(self.length)  # episodes read (finite), before `select` and `episodes`
         if select is not None:
             self.data, self.length = select(self)
         if episodes is not None:

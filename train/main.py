@@ -109,6 +109,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="std of Gaussian noise added to the normalized state in training (default: off)")
     g.add_argument("--state-dropout", type=float, default=None, metavar="P",
                    help="probability per sample of zeroing the whole normalized state in training (default: off)")
+    g.add_argument("--successful-demos", action="store_true",
+                   help="pretrain only on the demos whose oracle reached every sub-stage (train.dataset.successful_only; "
+                        "for DART demos, which fail part of their contact phases; default: every finite demo)")
     g = p.add_argument_group("evaluation")
     g.add_argument("--models", nargs="+", default=None,
                    help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants; add `pretrain` "
@@ -369,13 +372,17 @@ def relative_actions(args) -> bool:
 
 
 def stage_pretrain(args, mesh) -> str:
-    from train.dataset import DemoDataset
+    from train.dataset import DemoDataset, successful_only
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
     per_step = args.action_norm == "chunk_step"  # validate() has refused it with absolute actions
+    keep = dict(extra_fields=("stage",), select=successful_only) if args.successful_demos else {}
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
                           relative_chunk=cfg.chunk if relative_actions(args) else 0,
-                          privileged=cfg.reads_privileged, per_step_stats=per_step)
+                          privileged=cfg.reads_privileged, per_step_stats=per_step, **keep)
+    if args.successful_demos:
+        print(f"[pretrain] --successful-demos: {dataset.num_episodes} of {dataset.num_read} episodes kept",
+              flush=True)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
     grounding = None
@@ -402,7 +409,8 @@ def stage_pretrain(args, mesh) -> str:
                              f"stats: pass --action-norm {flag}")
         print(f"[pretrain] warm start from {args.init} (step {init.meta.get('step')}, {init.weights} weights)")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
-                max_seconds=max_seconds(args), grounding=grounding, init_from=init, compute=compute_of(args))
+                max_seconds=max_seconds(args), grounding=grounding, init_from=init, compute=compute_of(args),
+                extra_meta={"demos_kept": "successful"} if args.successful_demos else None)
     return out
 
 
