@@ -105,6 +105,9 @@ def main(argv=None) -> int:
                       "position (the clean command is recorded); 0 = clean demos")
   p.add_argument("--action-noise-rho", type=float, default=0.9, metavar="RHO",
                  help="per-step correlation of that offset, in [0, 1)")
+  p.add_argument("--action-noise-near", type=float, default=0.0, metavar="M",
+                 help="reach-only DART: the offset also fades with each arm's distance to its target, gone within M "
+                      "metres (whole beyond 2 M), so grasps are the oracle's own (envs_mjx/dart.py; default 0: off)")
   a = p.parse_args(argv)
   tasks = list(envs_mjx.tasks()) if a.task == "all" else [a.task]
   for t in tasks:
@@ -114,7 +117,7 @@ def main(argv=None) -> int:
   if a.action_noise:
     from envs_mjx.dart import ActionNoise
     try:
-      noise = ActionNoise(a.action_noise, a.action_noise_rho).check()
+      noise = ActionNoise(a.action_noise, a.action_noise_rho, a.action_noise_near).check()
     except ValueError as e:
       p.error(str(e))
   m = generate(tasks, a.episodes, a.seed, a.out, a.chunk, a.image_size, a.horizon, noise=noise)

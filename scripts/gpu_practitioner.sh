@@ -18,6 +18,8 @@
 #          executed position, the oracle's clean command recorded; RUN/demosdart, made only when dart is in ROWS)
 #   dartNN[rMM] the recipe on DART demos at SIGMA = NN mm and per-step correlation 0.MM (default 0.9; dart15r97: 1.5
 #          cm, 0.97, an offset that persists ~33 steps like a policy's aim error; RUN/demosdart15r97): several in one call
+#   dartNN[rMM]nKK reach-only DART (--action-noise-near 0.KK m: each arm's offset gone within KK cm of its target, so
+#          the grasps are the oracle's own; dart15r97n3: 1.5 cm, 0.97, gone within 3 cm)
 #   dartNN[rMM]s the same DART demos, trained only on those the oracle completed (--successful-demos: at 1.5 cm / 0.97
 #          it fails unzip_bag's contact phase in half of them, wipe_vase's in 16%)
 #   widedart the wide slow stream on the DART demos (against `wide`, DART alone changes)
@@ -68,10 +70,12 @@ px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera 
 sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
 dart_tag() { case "$1" in dart|widedart) echo dart ;; dart[0-9]*s) echo "${1%s}" ;; dart[0-9]*) echo "$1" ;; esac; }  # its DART demos
-dart_noise() {  # a DART demo set's generate flags: dart -> DART_SIGMA; dartNN[rMM] -> NN mm, correlation 0.MM
+dart_noise() {  # a DART demo set's generate flags: dart -> DART_SIGMA; dartNN[rMM][nKK] -> NN mm, correlation 0.MM, near KK cm
   [ "$1" = dart ] && { echo "--action-noise ${DART_SIGMA:-0.01}"; return; }
-  local t=${1#dart}; local mm=${t%%r*}; local rho=; [ "$t" = "$mm" ] || rho="--action-noise-rho 0.${t#*r}"
-  echo "--action-noise $(python -c "print($mm / 1000)") $rho"; }
+  [[ "$1" =~ ^dart([0-9]+)(r([0-9]+))?(n([0-9]+))?$ ]] || { echo "bad DART row $1" >&2; return 1; }
+  echo "--action-noise $(python -c "print(${BASH_REMATCH[1]} / 1000)")" \
+    "${BASH_REMATCH[3]:+--action-noise-rho 0.${BASH_REMATCH[3]}}" \
+    "${BASH_REMATCH[5]:+--action-noise-near $(python -c "print(${BASH_REMATCH[5]} / 100)")}"; }
 demos_of() { local d; d=$(dart_tag "$1"); [ -n "$d" ] && { echo "$RUN/demos$d"; return; }; echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
 DARTS=$(for r in $ROWS; do dart_tag "$r"; done | sort -u)      # the DART demo sets the rows need, made once each
 scenes_of() { [ "$1" = approach ] && echo "$RUN/scenesmixed" || echo "$RUN/scenes$(sfx "$(px_of "$1")")"; }  # its scenes

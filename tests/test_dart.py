@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_mjx.dart import POSITION_DIMS, ActionNoise, noisy_scripted_controller, offset
+from envs_mjx.dart import POSITION_DIMS, ActionNoise, noisy_scripted_controller, offset, reach_fade
 from envs_mjx.env import GRIP_DIMS
 from envs_mjx.rollout import run_episode
 
@@ -92,3 +92,24 @@ def test_offset_is_faded_by_each_arms_own_grip():
 def test_bad_noise_settings_are_refused(sigma, rho, match):
     with pytest.raises(ValueError, match=match):
         noisy_scripted_controller(_StubEnv(), ActionNoise(sigma, rho))
+
+
+def test_reach_fade_turns_each_arms_offset_off_near_its_target():
+    """`reach_fade` (ActionNoise.near): whole beyond 2 near, gone within near, linear between; a one-arm task's target
+    is the right arm's and its idle left arm keeps its offset."""
+    near = 0.03
+    target_l, target_r = jnp.array([0.1, 0.2, 0.3]), jnp.array([0.5, -0.2, 0.1])
+    priv2 = jnp.concatenate([target_l, target_r, jnp.zeros(2)])
+    clean = jnp.zeros(14)
+    clean = clean.at[jnp.asarray(POSITION_DIMS[:3])].set(target_l + jnp.array([0.045, 0.0, 0.0]))  # 1.5 near: half
+    clean = clean.at[jnp.asarray(POSITION_DIMS[3:])].set(target_r + jnp.array([0.0, 0.0, 0.01]))  # within near
+    np.testing.assert_allclose(np.asarray(reach_fade(clean, priv2, near, bimanual=True)), [0.5, 0.0], atol=1e-6)
+    far = clean.at[jnp.asarray(POSITION_DIMS[3:])].set(target_r + jnp.array([0.0, 0.1, 0.0]))  # beyond 2 near
+    np.testing.assert_allclose(np.asarray(reach_fade(far, priv2, near, bimanual=True)), [0.5, 1.0], atol=1e-6)
+    priv1 = jnp.concatenate([target_r, jnp.array([1.0, 0.0, 0.0, 0.0, 0.0])])  # one arm: [xyz, cos, sin, goal, 0]
+    np.testing.assert_allclose(np.asarray(reach_fade(clean, priv1, near, bimanual=False)), [1.0, 0.0], atol=1e-6)
+    n = jnp.ones(6)
+    o = np.asarray(offset(n, clean, reach_fade(clean, priv2, near, bimanual=True)))
+    np.testing.assert_allclose(o[list(POSITION_DIMS)], [0.5, 0.5, 0.5, 0, 0, 0], atol=1e-6)
+    with pytest.raises(ValueError, match="near"):
+        ActionNoise(0.01, 0.9, -0.01).check()
