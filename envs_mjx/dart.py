@@ -47,14 +47,14 @@ class ActionNoise(NamedTuple):
         return self
 
 
-def reach_fade(clean_action: jax.Array, privileged: jax.Array, near: float, bimanual: bool) -> jax.Array:
+def reach_fade(clean_action: jax.Array, privileged: jax.Array, near: float, two_arms: bool) -> jax.Array:
     """Per arm `[2]` (left, right): 1 while its commanded position is beyond `2 near` of the target it reaches, 0
-    within `near`, linear between. Targets from `obs["privileged"] [8]` (docs/tasks.md): a bimanual task's
+    within `near`, linear between. Targets from `obs["privileged"] [8]` (docs/tasks.md): a two-arm task's
     `[left xyz, right xyz, ...]`; a one-arm task's `[xyz, ...]` is the right arm's, and its idle left arm keeps 1."""
     pos = clean_action[jnp.asarray(POSITION_DIMS)].reshape(2, 3)
-    target = privileged[:6].reshape(2, 3) if bimanual else jnp.stack([privileged[:3], privileged[:3]])
+    target = privileged[:6].reshape(2, 3) if two_arms else jnp.stack([privileged[:3], privileged[:3]])
     fade = jnp.clip((jnp.linalg.norm(pos - target, axis=-1) - near) / near, 0.0, 1.0)
-    return fade if bimanual else fade.at[0].set(1.0)
+    return fade if two_arms else fade.at[0].set(1.0)
 
 
 def offset(n: jax.Array, clean_action: jax.Array, fade: jax.Array | None = None) -> jax.Array:
@@ -70,7 +70,7 @@ def noisy_scripted_controller(env, noise: ActionNoise, blind: bool = False) -> C
     noise.check()
     init, act = scripted_policy(env, blind)
     keep, fresh = noise.rho, (1.0 - noise.rho**2) ** 0.5 * noise.sigma
-    bimanual = noise.near > 0 and "left_grasp" in env.spec.stage_names  # both arms reach (privileged_two_arms)
+    two_arms = noise.near > 0 and env.spec.two_arms
 
     def init_carry(state):
         key = jax.random.fold_in(state.info["rng"], _NOISE_SALT)
@@ -81,7 +81,7 @@ def noisy_scripted_controller(env, noise: ActionNoise, blind: bool = False) -> C
         c, n, key = carry
         action, c = act(c, state)
         key, k = jax.random.split(key)
-        fade = reach_fade(action, state.obs["privileged"], noise.near, bimanual) if noise.near > 0 else None
+        fade = reach_fade(action, state.obs["privileged"], noise.near, two_arms) if noise.near > 0 else None
         executed = action + offset(n, action, fade)
         n = keep * n + fresh * jax.random.normal(k, n.shape)
         return executed[None], (c, n, key), action

@@ -103,13 +103,13 @@ def test_reach_fade_turns_each_arms_offset_off_near_its_target():
     clean = jnp.zeros(14)
     clean = clean.at[jnp.asarray(POSITION_DIMS[:3])].set(target_l + jnp.array([0.045, 0.0, 0.0]))  # 1.5 near: half
     clean = clean.at[jnp.asarray(POSITION_DIMS[3:])].set(target_r + jnp.array([0.0, 0.0, 0.01]))  # within near
-    np.testing.assert_allclose(np.asarray(reach_fade(clean, priv2, near, bimanual=True)), [0.5, 0.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(reach_fade(clean, priv2, near, two_arms=True)), [0.5, 0.0], atol=1e-6)
     far = clean.at[jnp.asarray(POSITION_DIMS[3:])].set(target_r + jnp.array([0.0, 0.1, 0.0]))  # beyond 2 near
-    np.testing.assert_allclose(np.asarray(reach_fade(far, priv2, near, bimanual=True)), [0.5, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(reach_fade(far, priv2, near, two_arms=True)), [0.5, 1.0], atol=1e-6)
     priv1 = jnp.concatenate([target_r, jnp.array([1.0, 0.0, 0.0, 0.0, 0.0])])  # one arm: [xyz, cos, sin, goal, 0]
-    np.testing.assert_allclose(np.asarray(reach_fade(clean, priv1, near, bimanual=False)), [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(reach_fade(clean, priv1, near, two_arms=False)), [1.0, 0.0], atol=1e-6)
     n = jnp.ones(6)
-    o = np.asarray(offset(n, clean, reach_fade(clean, priv2, near, bimanual=True)))
+    o = np.asarray(offset(n, clean, reach_fade(clean, priv2, near, two_arms=True)))
     np.testing.assert_allclose(o[list(POSITION_DIMS)], [0.5, 0.5, 0.5, 0, 0, 0], atol=1e-6)
     with pytest.raises(ValueError, match="near"):
         ActionNoise(0.01, 0.9, -0.01).check()
