@@ -36,7 +36,8 @@ def test_each_table_plans_its_rows_models_and_cells():
     t3 = paper.plan("table3", [0])
     assert {j.model.variant for j in t3 if j.kind == "train"} == {f"Ex{i}" for i in range(8)}
     f3 = [j for j in paper.plan("fig3", [4]) if j.kind == "fig3"]
-    assert {(j.model.variant, j.seed) for j in f3} == {("Ex0", 4), ("Ex1", 4), ("Ex3", 4)} and len(f3) == 12
+    assert {(j.model.variant, j.model.tag, j.seed) for j in f3} == \
+        {("Ex0", "", 4), ("Ex1", "", 4), ("Ex3", "", 4), ("Ex3", "keep_state", 4)} and len(f3) == 16
 
 
 def test_paper_numbers_are_transcribed_whole():

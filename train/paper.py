@@ -68,7 +68,7 @@ def plan(target: str, seeds) -> list[Job]:
     jobs = [Job("demos"), Job("pretrain")]
     per_model: dict[tuple[Model, int], list[Job]] = {}
     if target == "fig3":
-        for model in FIG3_MODELS:
+        for model in FIG3_MODELS.values():
             per_model[(model, seeds[0])] = [Job("fig3", model, seeds[0], task) for task in FIG3_TASKS]
     else:
         table = TABLES[target]
@@ -456,11 +456,11 @@ def write(target: str, args, runner, command: str) -> dict:
     from train import paper_report
     if target == "fig3":
         results = {}
-        for model in FIG3_MODELS:
+        for label, model in FIG3_MODELS.items():
             for task in FIG3_TASKS:
                 r = runner.load(Job("fig3", model, args.seeds[0], task))
                 if r is not None:
-                    results[(model.variant, task)] = r
+                    results[(label, task)] = r
         meta = {"config": args.config, "scripted episodes per task": args.fig3_episodes,
                 "every n-th control step": args.fig3_every, "eval seed": args.eval_seed, "seed": args.seeds[0]}
         record = paper_report.fig3_aggregate(results, meta)

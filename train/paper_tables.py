@@ -187,10 +187,14 @@ TABLES = {t.name: t for t in (TABLE1, TABLE2, TABLE3)}
 
 # Fig. 3: the paper contrasts fine-tuning without touch (Ex0) with direct tactile incorporation (Ex1); Ex3 adds the
 # gate, read with either query. Frames: scripted episodes of these tasks.
-FIG3_MODELS = (_finetune("Ex0"), _finetune("Ex1"), _finetune("Ex3"))
+# Beyond the paper: the state-kept Ex3 (Table 1's Ex3+state, the row that adds unzip_bag's contact skill), whose query
+# in contact is z_T + z_S. {label in the figure: model}
+FIG3_MODELS = {"Ex0": _finetune("Ex0"), "Ex1": _finetune("Ex1"), "Ex3": _finetune("Ex3"),
+               "Ex3+state": EX3_KEEP_STATE}
 FIG3_TASKS = CONTACT_TASKS
-FIG3_COMPARISONS = (  # ((model, query), (model, query)): target share A - B on the same frames
-    (("Ex1", "tactile"), ("Ex0", "state")), (("Ex3", "gate"), ("Ex0", "state")), (("Ex3", "tactile"), ("Ex3", "state")))
+FIG3_COMPARISONS = (  # ((label, query), (label, query)): target share A - B on the same frames
+    (("Ex1", "tactile"), ("Ex0", "state")), (("Ex3", "gate"), ("Ex0", "state")), (("Ex3", "tactile"), ("Ex3", "state")),
+    (("Ex3+state", "gate"), ("Ex0", "state")), (("Ex3+state", "tactile"), ("Ex3+state", "state")))
 
 # Where the paper disagrees with itself: kept next to the numbers so that nobody "fixes" the transcription.
 PAPER_NOTES = {
