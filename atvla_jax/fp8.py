@@ -6,10 +6,13 @@ the output projection, the MLP's two layers; `BLOCK_DENSES`) computes `x @ w` fr
 
 - the weight `w [*in, *out]` once, at serve time (`quantize_blocks`, from `serving_params`): `w ~ w_f8 * scale`;
 - the activation `x [..., K]` on every call (dynamic): its scale from max |x| over the whole tensor, in f32;
-- the product in the form XLA:GPU's GEMM rewriter turns into one cuBLASLt FP8 GEMM on Hopper
-  (`__cublas$lt$matmul$f8`): `dot(convert(x_f8) * x_scale, convert(w_f8) * w_scale)` on 2-D operands, in the compute
-  dtype. The rewriter takes scalar scales only, so both are per tensor. Off the GPU (CPU) the same expression runs
-  as written, a dot of the dequantized values: the tests there check the GPU's numbers up to accumulation order.
+- the product as a dot of the e4m3 operands themselves, `dot(x_f8, w_f8) * (x_scale * w_scale)` on 2-D operands, its
+  output in the compute dtype: the direct FP8 GEMM that JAX recommends now that XLA's pattern-matched form (the
+  dequantize-then-dot, `dot(convert(x_f8) * x_scale, convert(w_f8) * w_scale)`) is deprecated. That first form was
+  measured on an H200 (JAX 0.11.2, 2026-12-24): XLA did not rewrite it into `__cublas$lt$matmul$f8`; it dequantized
+  every weight into a bf16 copy on every call (slow stream 14.3 ms against 9.2 ms native). Off the GPU (CPU) XLA
+  converts the operands and runs the same sum of products: the tests there check the GPU's numbers up to
+  accumulation order.
 
 Scales are powers of two (the smallest with max |x| / scale <= 448): scaling and unscaling are then exact in any
 dtype, bf16 included, and the only error is e4m3's rounding (at most 2^-4 relative, half a step of its mantissa).
@@ -74,9 +77,10 @@ def dense(layer: dict, x: jax.Array, in_axes: int = 1) -> jax.Array:
     -> `[..., *out]` in the dtype of `x`, plus the layer's bias: one FP8 GEMM on the GPU."""
     dtype, w_f8 = x.dtype, layer["w_f8"]
     out, k = w_f8.shape[:w_f8.ndim - in_axes], math.prod(w_f8.shape[w_f8.ndim - in_axes:])
-    x_f8, x_scale = quantize(x.reshape(-1, k))  # [M, K]: 2-D, as the rewriter needs each operand
-    lhs = x_f8.astype(dtype) * x_scale.astype(dtype)  # exact: the scales are powers of two
-    rhs = w_f8.reshape(-1, k).astype(dtype) * layer["scale"].astype(dtype)  # [N, K]
-    y = jax.lax.dot_general(lhs, rhs, (((1,), (1,)), ((), ())), preferred_element_type=dtype)  # [M, N]
+    x_f8, x_scale = quantize(x.reshape(-1, k))  # [M, K]
+    # the dot of the e4m3 operands themselves (one FP8 GEMM on Hopper), then both scales on its output: exact, the
+    # scales being powers of two
+    y = jax.lax.dot_general(x_f8, w_f8.reshape(-1, k), (((1,), (1,)), ((), ())), preferred_element_type=dtype)  # [M, N]
+    y = y * (x_scale * layer["scale"]).astype(dtype)
     y = y.reshape(*x.shape[:-1], *out)
     return y + layer["b"].astype(dtype) if "b" in layer else y
