@@ -1,9 +1,9 @@
 """The slow stream's FP8 GEMMs (`Compute(slow_gemm="fp8")`, `atvla_jax/fp8.py`, issue 16): e4m3 weights and
 activations with per-tensor power-of-two scales stay within e4m3's rounding of the reference, on the CPU (the same
-dequantize-then-dot expression XLA:GPU turns into cuBLASLt FP8 GEMMs).
+dot of e4m3 operands that XLA:GPU runs as cuBLASLt FP8 GEMMs), and every dense layer of the slow blocks is such a dot.
 
 Tolerances (CPU, `sim_small` with a 1-block vision tower and non-zero adaLN gates, 4 random observations; measured on
-3 observation seeds in f32 and bf16, 2026-12-23):
+3 observation seeds in f32 and bf16, 2026-12-23; unchanged by the direct e4m3 dot of 2026-12-24):
 - the SlowCache's keys and values: mean |fp8 - reference| / mean |reference| <= 0.2 (measured 0.074-0.078: e4m3 has 3
   mantissa bits, so each operand carries ~3% rms rounding; bf16's own is ~0.01);
 - the actions sampled from it on the same noise, in normalized action units (std ~1): max <= 0.04, mean <= 0.01
@@ -50,6 +50,18 @@ def test_fp8_slow_stream_stays_within_e4m3_rounding_of_the_reference(model, dtyp
     assert 0.03 < min(rel) and max(rel) <= CACHE_REL_MEAN  # > 0.03: e4m3's rounding was really applied
     err = np.abs(out - ref)
     assert err.max() <= ACTIONS_MAX and err.mean() <= ACTIONS_MEAN
+
+
+def test_every_slow_block_dense_layer_is_a_dot_of_e4m3_operands(model):
+    # the form XLA:GPU gives cuBLASLt's FP8 GEMM (the dequantize-then-dot form was not rewritten on an H200: it wrote a
+    # bf16 copy of every weight on every call, docs/performance.md); 4 dense layers per block of both stacks
+    cfg, params, obs = model
+    compute = Compute(slow_gemm="fp8")
+    served = serving_params(params, compute)
+    text = policy.slow_stream_jit.lower(served, obs, cfg=cfg, compute=compute).as_text()
+    dots = [line for line in text.splitlines() if "stablehlo.dot_general" in line]
+    e4m3 = [line for line in dots if line.count("f8E4M3FN>") >= 2]  # both operands e4m3
+    assert len(e4m3) == len(fp8.BLOCK_DENSES) * (cfg.vit_layers + cfg.slow_layers), (len(e4m3), len(dots))
 
 
 def test_e4m3_round_trip_is_within_half_a_mantissa_step():
