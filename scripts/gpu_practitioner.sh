@@ -19,7 +19,8 @@
 #   dartNN[rMM] the recipe on DART demos at SIGMA = NN mm and per-step correlation 0.MM (default 0.9; dart15r97: 1.5
 #          cm, 0.97, an offset that persists ~33 steps like a policy's aim error; RUN/demosdart15r97): several in one call
 #   dartNN[rMM]nKK reach-only DART (--action-noise-near 0.KK m: each arm's offset gone within KK cm of its target, so
-#          the grasps are the oracle's own; dart15r97n3: 1.5 cm, 0.97, gone within 3 cm)
+#          the grasps are the oracle's own; dart15r97n3: 1.5 cm, 0.97, gone within 3 cm; dart15r97n1: within 1 cm, so
+#          the demos also show the gripper low and off the object, where pick_place's misses hover)
 #   dartNN[rMM]s the same DART demos, trained only on those the oracle completed (--successful-demos: at 1.5 cm / 0.97
 #          it fails unzip_bag's contact phase in half of them, wipe_vase's in 16%)
 #   widedart the wide slow stream on the DART demos (against `wide`, DART alone changes)
