@@ -120,3 +120,40 @@ def test_successful_only_keeps_the_episodes_that_reached_every_sub_stage(tmp_pat
     set_stage(paths[0], lambda st: st.__setitem__(slice(None), 0))  # no stamp episode succeeds
     with pytest.raises(ValueError, match="no stamp episode reached all its sub-stages"):
         load()
+
+
+def test_dart_until_grasp_cuts_dart_episodes_to_their_reach_and_keeps_clean_ones_whole(tmp_path):
+    """`train.dataset.dart_until_grasp` (pretrain's --dart-until-grasp) on a mix of a clean and a DART folder of the
+    same tasks (`train.demos.merge(mix=True)`): DART episodes end where their first sub-stage is done, clean ones are
+    whole, and a folder with no DART shard is refused."""
+    from train.dataset import dart_until_grasp
+    from train.demos import merge
+    roots = [write_synthetic_shards(str(tmp_path / name), episodes=3, horizon=10, n_stages=2)
+             for name in ("clean", "dart")]
+    for root in roots:
+        with open(os.path.join(root, "manifest.json")) as f:
+            m = json.load(f)
+        m.update(image_size=32, task_ids={t: i for i, t in enumerate(m["tasks"])},  # what generate writes
+                 instructions={t: t for t in m["tasks"]})
+        for s in m["shards"]:  # the first sub-stage done at frame 4, the second at 8
+            path = os.path.join(root, s["file"])
+            with np.load(path) as z:
+                arrays = {k: z[k].copy() for k in z.files}
+            arrays["stage"][:] = 0
+            arrays["stage"][:, 4:] = 1
+            arrays["stage"][:, 8:] = 2
+            np.savez(path, **arrays)
+        m["action_noise"] = {"sigma": 0.015, "rho": 0.97, "near": 0.01} if root.endswith("dart") else None
+        with open(os.path.join(root, "manifest.json"), "w") as f:
+            json.dump(m, f)
+    with pytest.raises(ValueError, match="appear in more than one"):
+        merge(roots, str(tmp_path / "mix"))
+    mixed = merge(roots[::-1], str(tmp_path / "mix"), mix=True)  # the DART folder first: its noise is not the mix's
+    load = lambda root: DemoDataset(root, tactile_format=None, extra_fields=("stage", "noisy"),  # noqa: E731
+                                    select=dart_until_grasp)
+    ds = load(mixed)
+    assert ds.num_episodes == ds.num_read == 12 and sorted(ds.tasks) == ["pick_place", "stamp"]
+    assert ds.data["noisy"].sum() == 6
+    assert set(ds.length[ds.data["noisy"]]) == {4} and set(ds.length[~ds.data["noisy"]]) == {10}
+    with pytest.raises(ValueError, match="no DART episode"):
+        load(roots[0])

@@ -21,7 +21,7 @@ import dataclasses
 
 import numpy as np
 
-EPISODE_FIELDS = ("instruction", "task_id")  # per-episode fields of the shards; every other field is per frame
+EPISODE_FIELDS = ("instruction", "task_id", "noisy")  # per-episode fields of the shards; every other field is per frame
 
 
 def contact_stages(tasks) -> dict[str, int]:

@@ -64,6 +64,24 @@ def successful_only(dataset: "DemoDataset") -> tuple[dict, np.ndarray]:
     return {k: v[ok] for k, v in dataset.data.items()}, dataset.length[ok]
 
 
+def dart_until_grasp(dataset: "DemoDataset") -> tuple[dict, np.ndarray]:
+    """A `DemoDataset(extra_fields=("stage", "noisy"), select=dart_until_grasp)`: every DART episode (a shard whose
+    folder recorded `action_noise`, envs_mjx/dart.py) cut to its frames before its first sub-stage is done (the reach:
+    the offsets' corrections, also low beside the object), every clean episode whole (the grasp and the contact phase
+    as the oracle does them). A DART grasp is made from a displaced pose, and a policy trained on what follows it
+    does the contact phases worse (docs/results.md); its reach frames alone teach the way back. A DART episode
+    whose first sub-stage is done within 2 frames is dropped."""
+    noisy = dataset.data["noisy"]
+    valid = np.arange(dataset.data["stage"].shape[1])[None, :] < dataset.length[:, None]
+    done = valid & (dataset.data["stage"] >= 1)
+    first = np.where(done.any(1), done.argmax(1), dataset.length)  # frames of the reach
+    length = np.where(noisy, np.minimum(first, dataset.length), dataset.length).astype(np.int32)
+    keep = length >= 2
+    if not noisy.any():
+        raise ValueError(f"{dataset.root}: no DART episode (no shard records action_noise): nothing to cut")
+    return {k: v[keep] for k, v in dataset.data.items()}, length[keep]
+
+
 class DemoDataset:
     """The episodes of the selected tasks, held in host memory (only the fields the model reads)."""
 
@@ -100,9 +118,12 @@ class DemoDataset:
             if shard["task"] not in self.tasks:
                 continue
             with np.load(os.path.join(root, shard["file"])) as z:
-                for k in fields:
-                    parts[k].append(z[k])
                 n, horizon = z["action"].shape[:2]
+                for k in fields:
+                    if k == "noisy":  # per episode: its folder rolled it out with DART offsets (`merge` keeps it)
+                        parts[k].append(np.full(n, bool(shard.get("action_noise", self.manifest.get("action_noise")))))
+                    else:
+                        parts[k].append(z[k])
                 lengths.append(z["length"] if "length" in z.files else np.full(n, horizon, np.int32))
         if not lengths:
             raise ValueError(f"no shards for tasks {self.tasks} in {root}")

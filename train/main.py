@@ -112,6 +112,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--successful-demos", action="store_true",
                    help="pretrain only on the demos whose oracle reached every sub-stage (train.dataset.successful_only; "
                         "for DART demos, which fail part of their contact phases; default: every finite demo)")
+    g.add_argument("--dart-until-grasp", action="store_true",
+                   help="DART demos (shards of a folder made with --action-noise) keep only their frames before the first "
+                        "sub-stage, clean demos whole (train.dataset.dart_until_grasp; --demos a merge of both kinds)")
     g = p.add_argument_group("evaluation")
     g.add_argument("--models", nargs="+", default=None,
                    help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants; add `pretrain` "
@@ -372,17 +375,20 @@ def relative_actions(args) -> bool:
 
 
 def stage_pretrain(args, mesh) -> str:
-    from train.dataset import DemoDataset, successful_only
+    from train.dataset import DemoDataset, dart_until_grasp, successful_only
     from train.trainer import train_stage
     cfg = model_config(args, "Ex0")
     per_step = args.action_norm == "chunk_step"  # validate() has refused it with absolute actions
-    keep = dict(extra_fields=("stage",), select=successful_only) if args.successful_demos else {}
+    if args.successful_demos and args.dart_until_grasp:
+        raise SystemExit("--successful-demos and --dart-until-grasp are two cuts of the demos: pass one")
+    keep = dict(extra_fields=("stage",), select=successful_only) if args.successful_demos else \
+        dict(extra_fields=("stage", "noisy"), select=dart_until_grasp) if args.dart_until_grasp else {}
     dataset = DemoDataset(demos_dir(args), tasks=args.tasks, tactile_format=None,
                           relative_chunk=cfg.chunk if relative_actions(args) else 0,
                           privileged=cfg.reads_privileged, per_step_stats=per_step, **keep)
-    if args.successful_demos:
-        print(f"[pretrain] --successful-demos: {dataset.num_episodes} of {dataset.num_read} episodes kept",
-              flush=True)
+    if args.successful_demos or args.dart_until_grasp:
+        print(f"[pretrain] --{'successful-demos' if args.successful_demos else 'dart-until-grasp'}: "
+              f"{dataset.num_episodes} of {dataset.num_read} episodes kept", flush=True)
     out = os.path.join(args.run, "pretrain")
     tcfg = _tcfg(args, "pretrain", args.steps if args.stage == "pretrain" else args.pretrain_steps)
     grounding = None
@@ -410,7 +416,8 @@ def stage_pretrain(args, mesh) -> str:
         print(f"[pretrain] warm start from {args.init} (step {init.meta.get('step')}, {init.weights} weights)")
     train_stage(out, cfg, tcfg, dataset, mesh, progress=not args.no_progress, desc="pretrain",
                 max_seconds=max_seconds(args), grounding=grounding, init_from=init, compute=compute_of(args),
-                extra_meta={"demos_kept": "successful"} if args.successful_demos else None)
+                extra_meta={"demos_kept": "successful"} if args.successful_demos else
+                {"demos_kept": "dart_until_grasp"} if args.dart_until_grasp else None)
     return out
 
 
