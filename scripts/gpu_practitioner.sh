@@ -21,6 +21,9 @@
 #   dartNN[rMM]nKK reach-only DART (--action-noise-near 0.KK m: each arm's offset gone within KK cm of its target, so
 #          the grasps are the oracle's own; dart15r97n3: 1.5 cm, 0.97, gone within 3 cm; dart15r97n1: within 1 cm, so
 #          the demos also show the gripper low and off the object, where pick_place's misses hover)
+#   dartNN[rMM][nKK]g the DART demos cut to their reach (before the first sub-stage) plus the clean demos whole, mixed
+#          (--dart-until-grasp on RUN/demosmix_<set>: the low, offset frames of the reach with the clean oracle's
+#          grasps and contact phases; dart15r97n1g: the offset gone only within 1 cm)
 #   dartNN[rMM]s the same DART demos, trained only on those the oracle completed (--successful-demos: at 1.5 cm / 0.97
 #          it fails unzip_bag's contact phase in half of them, wipe_vase's in 16%)
 #   widedart the wide slow stream on the DART demos (against `wide`, DART alone changes)
@@ -53,6 +56,7 @@ T0=$(date +%s); stamp() { echo "$1: $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DI
 row_args() {
   case "$1" in
     dart[0-9]*s) echo "--successful-demos" ;;
+    dart[0-9]*g) echo "--dart-until-grasp" ;;
     base|dart|dart[0-9]*|approach) echo "" ;;
     conv) echo "--set vision_stem=conv" ;;
     shift) echo "--aug-shift 2" ;;
@@ -70,19 +74,22 @@ for r in $ROWS; do row_args "$r" > /dev/null || exit 1; done
 px_of() { case "$1" in px64) echo 64 ;; *) echo 32 ;; esac; }  # a row's camera size (px)
 sfx() { [ "$1" = 32 ] && echo "" || echo "$1"; }                 # its demos / scenes: RUN/demos, RUN/demos64, ...
 SIZES=$(for r in $ROWS; do px_of "$r"; done | sort -un)          # the sizes the rows need, rendered once each
-dart_tag() { case "$1" in dart|widedart) echo dart ;; dart[0-9]*s) echo "${1%s}" ;; dart[0-9]*) echo "$1" ;; esac; }  # its DART demos
+dart_tag() { case "$1" in dart|widedart) echo dart ;; dart[0-9]*[sg]) echo "${1%[sg]}" ;; dart[0-9]*) echo "$1" ;; esac; }  # its DART demos
 dart_noise() {  # a DART demo set's generate flags: dart -> DART_SIGMA; dartNN[rMM][nKK] -> NN mm, correlation 0.MM, near KK cm
   [ "$1" = dart ] && { echo "--action-noise ${DART_SIGMA:-0.01}"; return; }
   [[ "$1" =~ ^dart([0-9]+)(r([0-9]+))?(n([0-9]+))?$ ]] || { echo "bad DART row $1" >&2; return 1; }
   echo "--action-noise $(python -c "print(${BASH_REMATCH[1]} / 1000)")" \
     "${BASH_REMATCH[3]:+--action-noise-rho 0.${BASH_REMATCH[3]}}" \
     "${BASH_REMATCH[5]:+--action-noise-near $(python -c "print(${BASH_REMATCH[5]} / 100)")}"; }
-demos_of() { local d; d=$(dart_tag "$1"); [ -n "$d" ] && { echo "$RUN/demos$d"; return; }; echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
+demos_of() { local d; d=$(dart_tag "$1"); case "$1" in dart[0-9]*g) echo "$RUN/demosmix_$d"; return ;; esac
+  [ -n "$d" ] && { echo "$RUN/demos$d"; return; }; echo "$RUN/demos$(sfx "$(px_of "$1")")"; }  # a row's demos
+MIXES=$(for r in $ROWS; do case "$r" in dart[0-9]*g) dart_tag "$r" ;; esac; done | sort -u)  # clean + DART mixes
 DARTS=$(for r in $ROWS; do dart_tag "$r"; done | sort -u)      # the DART demo sets the rows need, made once each
 scenes_of() { [ "$1" = approach ] && echo "$RUN/scenesmixed" || echo "$RUN/scenes$(sfx "$(px_of "$1")")"; }  # its scenes
 MIXED=""; case " $ROWS " in *" approach "*) MIXED=1 ;; esac
 if [ -z "${EVAL_ONLY:-}" ]; then
-uses() { for r in $ROWS; do [ "$(demos_of "$r")" = "$1" ] && return 0; done; return 1; }  # a row trains on demos $1
+uses() { [ -n "$MIXES" ] && [ "$1" = "$RUN/demos" ] && return 0  # a mix row trains on the clean demos too
+  for r in $ROWS; do [ "$(demos_of "$r")" = "$1" ] && return 0; done; return 1; }  # a row trains on demos $1
 for px in $SIZES; do s=$(sfx "$px"); for t in $TRAIN_TASKS; do
   uses "$RUN/demos$s" && [ ! -f "$RUN/demos${s}_$t/manifest.json" ] && python -m envs_mjx.generate --task "$t" --episodes "${DEMOS:-256}" --seed 0 \
     --horizon 200 --chunk "${DEMOS:-256}" --image-size "$px" --out "$RUN/demos${s}_$t" > "$RUN/gen${s}_$t.log" 2>&1 &
@@ -105,6 +112,7 @@ for px in $SIZES; do s=$(sfx "$px")
   ! uses "$RUN/demos$s" || python -c "from train.demos import merge; merge([f'$RUN/demos${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/demos$s')"
   python -c "from envs_mjx.scenes import merge_scenes; merge_scenes([f'$RUN/scenes${s}_{t}' for t in '$TRAIN_TASKS'.split()], '$RUN/scenes$s')"
 done
+for d in $MIXES; do python -c "from train.demos import merge; merge(['$RUN/demos', '$RUN/demos$d'], '$RUN/demosmix_$d', mix=True)"; done
 [ "${EVAL:-1}" = 0 ] && EVAL_T=0
 LEFT=$(( ${BUDGET:-580} - ($(date +%s) - T0) - ${EVAL_T:-200} - ${LOAD_T:-70} - 15 ))  # LOAD_T: compile + loading past the budget
 echo "pretrain time budget per row: $LEFT s" | tee -a "$OUT_DIR/timings.txt"
