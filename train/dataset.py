@@ -72,13 +72,13 @@ def dart_until_grasp(dataset: "DemoDataset") -> tuple[dict, np.ndarray]:
     does the contact phases worse (docs/results.md); its reach frames alone teach the way back. A DART episode
     whose first sub-stage is done within 2 frames is dropped."""
     noisy = dataset.data["noisy"]
-    valid = np.arange(dataset.data["stage"].shape[1])[None, :] < dataset.length[:, None]
-    done = valid & (dataset.data["stage"] >= 1)
-    first = np.where(done.any(1), done.argmax(1), dataset.length)  # frames of the reach
-    length = np.where(noisy, np.minimum(first, dataset.length), dataset.length).astype(np.int32)
-    keep = length >= 2
     if not noisy.any():
         raise ValueError(f"{dataset.root}: no DART episode (no shard records action_noise): nothing to cut")
+    valid = np.arange(dataset.data["stage"].shape[1])[None, :] < dataset.length[:, None]
+    done = valid & (dataset.data["stage"] >= 1)
+    first = np.where(done.any(1), done.argmax(1), dataset.length)  # frames of the reach (<= the valid ones)
+    length = np.where(noisy, first, dataset.length).astype(np.int32)
+    keep = length >= 2
     return {k: v[keep] for k, v in dataset.data.items()}, length[keep]
 
 

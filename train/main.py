@@ -113,8 +113,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="pretrain only on the demos whose oracle reached every sub-stage (train.dataset.successful_only; "
                         "for DART demos, which fail part of their contact phases; default: every finite demo)")
     g.add_argument("--dart-until-grasp", action="store_true",
-                   help="DART demos (shards of a folder made with --action-noise) keep only their frames before the first "
-                        "sub-stage, clean demos whole (train.dataset.dart_until_grasp; --demos a merge of both kinds)")
+                   help="DART demos (shards of a folder made with --action-noise) keep only their frames before the "
+                        "first sub-stage, clean demos whole (train.dataset.dart_until_grasp; --demos a merge of both "
+                        "kinds)")
     g = p.add_argument_group("evaluation")
     g.add_argument("--models", nargs="+", default=None,
                    help="stage folders under RUN (or paths) to evaluate (default: the fine-tuned variants; add `pretrain` "
