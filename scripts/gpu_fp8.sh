@@ -2,8 +2,9 @@
 # Issue 16: the slow stream's dense layers as FP8 GEMMs (Compute(slow_gemm="fp8"), atvla_jax/fp8.py) on one H100, in
 # ONE lent-GPU call (<= 9 min; carry: [".whl"]). Every stage is time-boxed; $OUT keeps what finished.
 #  1. whether XLA emitted FP8 GEMMs: go1's slow stream (bf16, head-major cache; fp8 and native) compiled from abstract
-#     params, the custom calls of its optimized HLO counted (`__cublas$lt$matmul$f8`: 192 if every dense layer of the
-#     24 ViT + 24 backbone blocks fused, 4 each) -> hlo_fp8.json, and the fp8 program's HLO -> slow_fp8.hlo.txt.gz;
+#     params, the custom calls of its optimized HLO counted (`__cublas$lt$matmul$f8`) with the Triton GEMM fusions
+#     whose dot reads e4m3 operands (`triton_f8_gemms`): 192 FP8 GEMMs in all if every dense layer of the 24 ViT + 24
+#     backbone blocks is one, 4 each (H200, 2026-12-24: 96 + 96) -> hlo_fp8.json, the fp8 HLO -> slow_fp8.hlo.txt.gz;
 #  2. at the same time (nothing is timed yet): the action error of "bf16 slow fp8" and "bf16 slow cudnn + fp8" against
 #     the f32 and bf16 references on the same noise, go1 at random weights (atvla_jax.bench.serving_accuracy) and the
 #     shipped sim checkpoint MODEL (train.serving_accuracy) -> acc_go1.json, acc_sim_small.json;
@@ -37,7 +38,10 @@ for gemm in ("fp8", "native"):
                             jax.random.key(0))  # shapes and dtypes only: nothing drawn, nothing on the card
     text = policy.slow_stream_jit.lower(params, obs, cfg=cfg, compute=compute).compile().as_text()
     counts[gemm] = dict(collections.Counter(re.findall(r'custom_call_target="([^"]+)"', text)),
-                        triton_gemm_fusions=text.count('"kind":"__triton_gemm"'), compile_s=time.perf_counter() - t0)
+                        triton_gemm_fusions=len(re.findall(r'"kind":"__triton(?:_nested)?_gemm', text)),
+                        # Triton GEMM fusions whose dot reads e4m3 operands: FP8 GEMMs that are not cuBLASLt calls
+                        triton_f8_gemms=len(re.findall(r'^%gemm_fusion\S*_computation \([^)]*f8e4m3fn', text, re.M)),
+                        compile_s=time.perf_counter() - t0)
     print(gemm, counts[gemm], flush=True)
     json.dump({"device": jax.devices()[0].device_kind, "jax": jax.__version__, "counts": counts},
               open(f"{out}/hlo_fp8.json", "w"), indent=1)  # after each program: the fp8 count survives a timeout
