@@ -10,7 +10,8 @@
 - `Compute(expert_weights="int8")`: every block's dense weight as int8 with per-output-channel scales
   (`quantize.quantize_blocks`);
 - `Compute(slow_gemm="fp8")`: every dense weight of the slow stream's transformer blocks (vision tower and backbone)
-  as e4m3 with a per-tensor scale (`fp8.quantize_blocks`).
+  as e4m3 with a per-tensor scale (`fp8.quantize_blocks`); `"fp8_static"`: the same, and the LayerNorm-fed layers
+  (q/k/v, fc1) carry their activation's static scale (`x_scale`).
 
 Only `params["expert"]` and, for `slow_gemm`, `params["slow"]` change; the other options of `Compute` read the
 checkpoint's params as they are. The transform is idempotent, and `check_form` (called when the expert is traced)
@@ -34,13 +35,13 @@ def fuse_expert(expert: dict) -> dict:
     return {**expert, "blocks": blocks, "block_modulation": stacked}
 
 
-def fp8_slow(slow: dict) -> dict:
+def fp8_slow(slow: dict, static: bool = False) -> dict:
     """The slow stream's params with its transformer blocks' dense weights (vision tower and backbone) in the FP8
-    form (`fp8.quantize_blocks`)."""
+    form (`fp8.quantize_blocks`; `static`: with the LayerNorm-fed layers' static activation scales)."""
     vision = dict(slow["vision"])
     if "vit" in vision:
-        vision["vit"] = fp8.quantize_blocks(vision["vit"])
-    return {**slow, "vision": vision, "backbone": fp8.quantize_blocks(slow["backbone"])}
+        vision["vit"] = fp8.quantize_blocks(vision["vit"], static)
+    return {**slow, "vision": vision, "backbone": fp8.quantize_blocks(slow["backbone"], static)}
 
 
 def serving_params(params: dict, compute: Compute) -> dict:
@@ -51,8 +52,8 @@ def serving_params(params: dict, compute: Compute) -> dict:
     if compute.expert_weights == "int8":
         expert = quantize_blocks(expert)
     params = {**params, "expert": expert}
-    if compute.slow_gemm == "fp8":
-        params["slow"] = fp8_slow(params["slow"])
+    if compute.slow_gemm != "native":
+        params["slow"] = fp8_slow(params["slow"], static=compute.slow_gemm == "fp8_static")
     return params
 
 
@@ -69,11 +70,14 @@ def check_form(expert: dict, compute: Compute) -> None:
 
 
 def check_slow_form(slow: dict, compute: Compute) -> None:
-    """Raise unless the slow stream's transformer blocks are in the form `compute.slow_gemm` reads (FP8 or float)."""
+    """Raise unless the slow stream's transformer blocks are in the form `compute.slow_gemm` reads (float, FP8, or
+    FP8 with static activation scales)."""
     blocks = slow["backbone"] + slow["vision"].get("vit", [])
-    want = compute.slow_gemm == "fp8"
-    wrong = sum(fp8.is_fp8(block["attn"]["qkv"]) != want for block in blocks)
+    want, static = compute.slow_gemm != "native", compute.slow_gemm == "fp8_static"
+    qkvs = [block["attn"]["qkv"] for block in blocks]
+    wrong = sum(fp8.is_fp8(q) != want or (want and fp8.is_static(q) != static) for q in qkvs)
     if wrong:
+        form = "float" if not want else "FP8, static activation scales" if static else "FP8, dynamic activation scales"
         raise ValueError(f"{wrong} of the slow stream's {len(blocks)} transformer blocks are not in the form "
-                         f"slow_gemm={compute.slow_gemm!r} reads ({'FP8' if want else 'float'} weights): make its "
+                         f"slow_gemm={compute.slow_gemm!r} reads ({form}): make its "
                          "params with serving_params.serving_params(params, compute)")

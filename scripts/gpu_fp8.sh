@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # Issue 16: the slow stream's dense layers as FP8 GEMMs (Compute(slow_gemm="fp8"), atvla_jax/fp8.py) on one H100, in
 # ONE lent-GPU call (<= 9 min; carry: [".whl"]). Every stage is time-boxed; $OUT keeps what finished.
-#  1. whether XLA emitted FP8 GEMMs: go1's slow stream (bf16, head-major cache; fp8 and native) compiled from abstract
-#     params, the custom calls of its optimized HLO counted (`__cublas$lt$matmul$f8`) with the Triton GEMM fusions
-#     whose dot reads e4m3 operands (`triton_f8_gemms`): 192 FP8 GEMMs in all if every dense layer of the 24 ViT + 24
-#     backbone blocks is one, 4 each (H200, 2026-12-24: 96 + 96) -> hlo_fp8.json, the fp8 HLO -> slow_fp8.hlo.txt.gz;
-#  2. at the same time (nothing is timed yet): the action error of "bf16 slow fp8" and "bf16 slow cudnn + fp8" against
-#     the f32 and bf16 references on the same noise, go1 at random weights (atvla_jax.bench.serving_accuracy) and the
-#     shipped sim checkpoint MODEL (train.serving_accuracy) -> acc_go1.json, acc_sim_small.json;
+#  1. whether XLA emitted FP8 GEMMs: go1's slow stream (bf16, head-major cache; fp8, fp8_static, native) compiled
+#     from abstract params, the custom calls of its optimized HLO counted (`__cublas$lt$matmul$f8`) with the Triton
+#     GEMM fusions whose dot reads e4m3 operands (`triton_f8_gemms`): 192 FP8 GEMMs in all if every dense layer of
+#     the 24 ViT + 24 backbone blocks is one, 4 each (H200, 2026-12-24: 96 + 96) -> hlo_fp8.json, the fp8 HLO ->
+#     slow_fp8.hlo.txt.gz;
+#  2. at the same time (nothing is timed yet): the action error of "bf16 slow fp8", "bf16 slow cudnn + fp8" and their
+#     "fp8 static" twins (Compute(slow_gemm="fp8_static")) against the f32 and bf16 references on the same noise,
+#     go1 at random weights (atvla_jax.bench.serving_accuracy) and the shipped sim checkpoint MODEL
+#     (train.serving_accuracy) -> acc_go1.json, acc_sim_small.json;
 #  3. then, on the idle card: serve_bench go1 bf16 b1 with the slow-attention rows' flags (1 Euler step, head-major,
-#     CUDA graphs) and --profile 3 (GEMM ms), for each GEMM:ATTENTION of SERVE (default "native:cudnn fp8:cudnn
-#     fp8:einsum native:einsum"), one after the other; a run that would start with less than SB_MIN s of BUDGET left is
+#     CUDA graphs) and --profile 3 (GEMM ms), for each GEMM:ATTENTION of SERVE (default "native:cudnn fp8_static:cudnn
+#     fp8:cudnn native:einsum"), one after the other; a run that would start with less than SB_MIN s of BUDGET left is
 #     skipped (logged) -> sb_<gemm>_<attention>.json.
 # ACC ("go1 sim_small"; "" skips 2), SERVE ("" skips 3), BUDGET (530 s from the start), HLO_T / ACC_T / SB_T (the
 # stages' time boxes). log.txt: every stage's lines.
@@ -31,7 +33,7 @@ from atvla_jax.serving_params import serving_params
 
 out, cfg, counts = sys.argv[1], config.get("go1"), {}
 obs = observations.select_slow(random_obs(cfg, 1, 0))
-for gemm in ("fp8", "native"):
+for gemm in ("fp8", "fp8_static", "native"):
     t0 = time.perf_counter()
     compute = config.Compute(dtype="bfloat16", euler_steps=1, cache_layout="head_major", slow_gemm=gemm)
     params = jax.eval_shape(lambda k: serving_params(policy.cast_params(policy.init(k, cfg), jnp.bfloat16), compute),
@@ -49,7 +51,7 @@ for gemm in ("fp8", "native"):
         with gzip.open(f"{out}/slow_fp8.hlo.txt.gz", "wt") as fh:
             fh.write(text)
 PY
-ACC="${ACC-go1 sim_small}"; OPTS=("bf16 slow fp8" "bf16 slow cudnn + fp8")
+ACC="${ACC-go1 sim_small}"; OPTS=("bf16 slow fp8" "bf16 slow cudnn + fp8" "bf16 slow fp8 static" "bf16 slow cudnn + fp8 static")
 [[ " $ACC " != *" go1 "* ]] || timeout "${ACC_T:-240}" python3 -m atvla_jax.bench.serving_accuracy --config go1 \
   --device gpu --obs 16 --batch 8 --options "${OPTS[@]}" --json "$OUT/acc_go1.json" > "$OUT/acc_go1.log" 2>&1 &
 [[ " $ACC " != *" sim_small "* ]] || timeout "${ACC_T:-240}" python3 -m train.serving_accuracy --model "$MODEL" \
@@ -61,7 +63,7 @@ done >> "$LOG"
 echo "stages 1-2: $(( $(date +%s) - T0 )) s" >> "$LOG"
 
 unset XLA_PYTHON_CLIENT_PREALLOCATE  # timed alone, with JAX's default allocator
-for v in ${SERVE-native:cudnn fp8:cudnn fp8:einsum native:einsum}; do
+for v in ${SERVE-native:cudnn fp8_static:cudnn fp8:cudnn native:einsum}; do
   g=${v%%:*}; a=${v#*:}; t=$(left)
   (( t >= ${SB_MIN:-90} )) || { echo "skipped serve_bench $g $a: $t s of the budget left" >> "$LOG"; continue; }
   (( t <= ${SB_T:-150} )) || t=${SB_T:-150}

@@ -8,6 +8,8 @@ Tolerances (CPU, `sim_small` with a 1-block vision tower and non-zero adaLN gate
   mantissa bits, so each operand carries ~3% rms rounding; bf16's own is ~0.01);
 - the actions sampled from it on the same noise, in normalized action units (std ~1): max <= 0.04, mean <= 0.01
   (measured max 0.009-0.013, mean 0.0028-0.0033).
+`Compute(slow_gemm="fp8_static")` (the LayerNorm-fed layers' activation scales from the norm's bound, made once) is
+held to the same tolerances: measured 2026-12-24 within 0.0005 of the dynamic scales' figures on every seed and dtype.
 """
 import dataclasses
 
@@ -42,26 +44,62 @@ def cache_and_actions(model, compute):
     return [np.asarray(x, np.float32) for x in (cache.keys, cache.values, actions)]
 
 
+@pytest.mark.parametrize("slow_gemm", ["fp8", "fp8_static"])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_fp8_slow_stream_stays_within_e4m3_rounding_of_the_reference(model, dtype):
+def test_fp8_slow_stream_stays_within_e4m3_rounding_of_the_reference(model, dtype, slow_gemm):
     *ref_kv, ref = cache_and_actions(model, Compute(dtype=dtype))
-    *kv, out = cache_and_actions(model, Compute(dtype=dtype, slow_gemm="fp8"))
+    *kv, out = cache_and_actions(model, Compute(dtype=dtype, slow_gemm=slow_gemm))
     rel = [np.abs(a - b).mean() / np.abs(b).mean() for a, b in zip(kv, ref_kv)]
     assert 0.03 < min(rel) and max(rel) <= CACHE_REL_MEAN  # > 0.03: e4m3's rounding was really applied
     err = np.abs(out - ref)
     assert err.max() <= ACTIONS_MAX and err.mean() <= ACTIONS_MEAN
 
 
-def test_every_slow_block_dense_layer_is_a_dot_of_e4m3_operands(model):
+@pytest.mark.parametrize("slow_gemm", ["fp8", "fp8_static"])
+def test_every_slow_block_dense_layer_is_a_dot_of_e4m3_operands(model, slow_gemm):
     # the form XLA:GPU gives cuBLASLt's FP8 GEMM (the dequantize-then-dot form was not rewritten on an H200: it wrote a
     # bf16 copy of every weight on every call, docs/performance.md); 4 dense layers per block of both stacks
     cfg, params, obs = model
-    compute = Compute(slow_gemm="fp8")
+    compute = Compute(slow_gemm=slow_gemm)
     served = serving_params(params, compute)
     text = policy.slow_stream_jit.lower(served, obs, cfg=cfg, compute=compute).as_text()
     dots = [line for line in text.splitlines() if "stablehlo.dot_general" in line]
     e4m3 = [line for line in dots if line.count("f8E4M3FN>") >= 2]  # both operands e4m3
     assert len(e4m3) == len(fp8.BLOCK_DENSES) * (cfg.vit_layers + cfg.slow_layers), (len(e4m3), len(dots))
+
+
+def test_layer_norm_bound_holds_and_is_reached():
+    from atvla_jax.layers import layer_norm
+
+    rng = np.random.default_rng(1)
+    width = 64
+    norm = {"scale": jnp.asarray(rng.uniform(-2, 2, width), jnp.float32),
+            "bias": jnp.asarray(rng.uniform(-0.5, 0.5, width), jnp.float32)}
+    bound = float(fp8.layer_norm_bound(norm, width))
+    x = rng.standard_normal((256, width)).astype(np.float32) * 10.0 ** rng.uniform(-2, 2, (256, 1))
+    assert np.abs(np.asarray(layer_norm(norm, jnp.asarray(x)))).max() <= bound
+    # the bound is tight: one feature apart from all the others puts sqrt(width - 1) on it
+    i = int(np.argmax(np.sqrt(width - 1) * np.abs(np.asarray(norm["scale"])) + np.abs(np.asarray(norm["bias"]))))
+    spike = np.zeros((1, width), np.float32)
+    spike[0, i] = np.sign(float(norm["scale"][i]) * float(norm["bias"][i]) or 1.0) * 100.0
+    y = np.abs(np.asarray(layer_norm(norm, jnp.asarray(spike)))).max()
+    assert y > 0.999 * bound
+    assert float(fp8.layer_norm_bound({}, width)) == pytest.approx(np.sqrt(width - 1))
+
+
+def test_fp8_static_scales_only_the_layer_norm_fed_layers(model):
+    cfg, params, _ = model
+    served = serving_params(params, Compute(slow_gemm="fp8_static"))
+    for block in served["slow"]["backbone"] + served["slow"]["vision"]["vit"]:
+        for sub, name, norm in fp8.LN_FED:
+            layer = block[sub][name]
+            expected = fp8.pow2_scale(fp8.layer_norm_bound(block[norm], layer["w_f8"].shape[-1]))
+            assert float(layer["x_scale"]) == float(expected)
+        assert not fp8.is_static(block["attn"]["o"]) and not fp8.is_static(block["mlp"]["fc2"])  # their inputs: dynamic
+    # one form to the other and back: the scales come and go, the e4m3 weights stay
+    dynamic = serving_params(served, Compute(slow_gemm="fp8"))
+    assert not fp8.is_static(dynamic["slow"]["backbone"][0]["attn"]["qkv"])
+    jax.tree.map(np.testing.assert_array_equal, serving_params(dynamic, Compute(slow_gemm="fp8_static")), served)
 
 
 def test_e4m3_round_trip_is_within_half_a_mantissa_step():
@@ -93,13 +131,15 @@ def test_serving_params_put_only_the_slow_blocks_dense_weights_in_fp8(model):
 
 def test_bad_slow_gemm_and_params_in_the_wrong_form_are_named(model):
     cfg, params, obs = model
-    with pytest.raises(ValueError, match=r"slow_gemm='int8': expected one of \('native', 'fp8'\)"):
+    with pytest.raises(ValueError, match=r"slow_gemm='int8': expected one of \('native', 'fp8', 'fp8_static'\)"):
         Compute(slow_gemm="int8")
-    with pytest.raises(ValueError, match="slow_gemm='fp8' reads .FP8 weights.: make its params with serving_params"):
+    with pytest.raises(ValueError, match="slow_gemm='fp8' reads .FP8, dynamic.*: make its params with serving_params"):
         policy.slow_stream(params, obs, cfg, compute=Compute(slow_gemm="fp8"))
     served = serving_params(params, Compute(slow_gemm="fp8"))
-    with pytest.raises(ValueError, match="slow_gemm='native' reads .float weights."):
+    with pytest.raises(ValueError, match="slow_gemm='native' reads .float."):
         policy.slow_stream(served, obs, cfg)
+    with pytest.raises(ValueError, match="slow_gemm='fp8_static' reads .FP8, static activation scales."):
+        policy.slow_stream(served, obs, cfg, compute=Compute(slow_gemm="fp8_static"))
 
 
 def test_serve_bench_and_the_accuracy_table_name_the_fp8_options():
@@ -111,3 +151,4 @@ def test_serve_bench_and_the_accuracy_table_name_the_fp8_options():
     cpu = acc.selected(None, "cpu")
     assert cpu["bf16 slow fp8"] == {"dtype": "bfloat16", "slow_gemm": "fp8"}  # FP8 itself runs anywhere
     assert "bf16 slow cudnn + fp8" not in cpu and "bf16 slow cudnn + fp8" in acc.selected(None, "gpu")
+    assert cpu["bf16 slow fp8 static"] == {"dtype": "bfloat16", "slow_gemm": "fp8_static"}

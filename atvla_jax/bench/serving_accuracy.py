@@ -44,9 +44,11 @@ OPTIONS = {
     "bf16 slow cudnn": {"dtype": "bfloat16", "slow_attention": "cudnn"},
     "bf16 slow fp8": {"dtype": "bfloat16", "slow_gemm": "fp8"},
     "bf16 slow cudnn + fp8": {"dtype": "bfloat16", "slow_attention": "cudnn", "slow_gemm": "fp8"},
+    "bf16 slow fp8 static": {"dtype": "bfloat16", "slow_gemm": "fp8_static"},
+    "bf16 slow cudnn + fp8 static": {"dtype": "bfloat16", "slow_attention": "cudnn", "slow_gemm": "fp8_static"},
 }
 REFERENCES = ("f32", "bf16")
-GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8")  # cuDNN's fused attention: no CPU kernel
+GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8", "bf16 slow cudnn + fp8 static")  # cuDNN's fused attention: no CPU kernel
 EXECUTED = 4  # chunk steps a closed-loop eval executes by default (train.main --exec-steps)
 
 
