@@ -48,7 +48,8 @@ OPTIONS = {
     "bf16 slow cudnn + fp8 static": {"dtype": "bfloat16", "slow_attention": "cudnn", "slow_gemm": "fp8_static"},
 }
 REFERENCES = ("f32", "bf16")
-GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8", "bf16 slow cudnn + fp8 static")  # cuDNN's fused attention: no CPU kernel
+# cuDNN's fused attention: no CPU kernel
+GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8", "bf16 slow cudnn + fp8 static")
 EXECUTED = 4  # chunk steps a closed-loop eval executes by default (train.main --exec-steps)
 
 
