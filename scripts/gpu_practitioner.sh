@@ -46,7 +46,8 @@
 # SKIP_SETUP=1 runs it where mujoco is installed (a CPU dry run with tiny numbers; TRAIN_TASKS: fewer of the six).
 # $OUT: timings.txt (card, stage times, each row's steps reached), pretrain.log (each row's last lines),
 # eval_<row><EVAL_TAG>.json (gpu_eval.sh's eval_all.json of the row, with the row's `train.servo_gain` on pick_place under
-# "servo_gain" unless SERVO=0; SERVO_T its time box, EVAL_T's by default), exports_<k>.tgz (two rows' exported weights each): <= 8 files for four rows.
+# "servo_gain" unless SERVO=0; SERVO_T its time box, EVAL_T's by default; SERVO_HEIGHTS the gripper's heights, cm,
+# "8 10" by default: "2 4 8" shows where the steering fades), exports_<k>.tgz (two rows' exported weights each): <= 8 files for four rows.
 set -uo pipefail
 [ -n "${SKIP_SETUP:-}" ] || { source scripts/gpu_setup.sh || exit 1; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
@@ -161,7 +162,7 @@ for r in $ROWS; do  # every row's eval at once: one process per row and task
       EVAL_T="${EVAL_T:-200}" bash scripts/gpu_eval.sh > "$RUN/evalout_$e.log" 2>&1
     cp "$RUN/evalout_$e/eval_all.json" "$OUT_DIR/eval_$e.json" 2>/dev/null  # kept if the servo test is cut off
     [ "${SERVO:-1}" = 0 ] || timeout "${SERVO_T:-${EVAL_T:-200}}" python -m train.servo_gain --model "$RUN/row_$f/pretrain" \
-      --task pick_place --offsets 0 2 4 --heights 8 10 --step 3 --blind --json "$RUN/servo_$e.json" > "$RUN/servo_$e.log" 2>&1
+      --task pick_place --offsets 0 2 4 --heights ${SERVO_HEIGHTS:-8 10} --step 3 --blind --json "$RUN/servo_$e.json" > "$RUN/servo_$e.log" 2>&1
     python -c "import json, os, sys; e = json.load(open(sys.argv[1])); s = sys.argv[2]
 if os.path.exists(s): e['servo_gain'] = json.load(open(s))
 json.dump(e, open(sys.argv[3], 'w'), indent=1)" "$RUN/evalout_$e/eval_all.json" "$RUN/servo_$e.json" "$OUT_DIR/eval_$e.json" 2>/dev/null ) &
