@@ -12,8 +12,8 @@ the output projection, the MLP's two layers; `BLOCK_DENSES`) computes `x @ w` fr
   output in the compute dtype: the direct FP8 GEMM that Flax's FP8 guide recommends now that XLA's pattern-matched
   form (the dequantize-then-dot, `dot(convert(x_f8) * x_scale, convert(w_f8) * w_scale)`) is deprecated. That first
   form was measured on an H200 (JAX 0.11.2, 2026-12-24): XLA did not rewrite it into `__cublas$lt$matmul$f8`; it
-  dequantized every weight into a bf16 copy on every call (slow stream 14.3 ms against 9.2 ms native). Off the GPU (CPU) XLA
-  converts the operands and runs the same sum of products: the tests there check the GPU's numbers up to
+  dequantized every weight into a bf16 copy on every call (slow stream 14.3 ms against 9.2 ms native). Off the GPU
+  (CPU) XLA converts the operands and runs the same sum of products: the tests there check the GPU's numbers up to
   accumulation order.
 
 Scales are powers of two (the smallest with max |x| / scale <= 448): scaling and unscaling are then exact in any
