@@ -17,15 +17,15 @@ def test_each_table_plans_its_rows_models_and_cells():
     jobs = paper.plan("table1", [0, 1, 2])
     trains = [j for j in jobs if j.kind == "train"]
     assert [j.kind for j in jobs[:2]] == ["demos", "pretrain"]
-    # Ex0, Ex3 and Ex3 keeping the state token (headline rows) x 3 seeds, the baselines once; the grasped-start
-    # rows reuse those fine-tunes
+    # every row of Table 1 is a headline row: Ex0, Ex3, Ex3 keeping the state token and both baselines x 3 seeds; the
+    # grasped-start rows reuse those fine-tunes
     assert sorted((j.model.name, j.seed) for j in trains) == sorted(
         [(f"finetune_{v}", s) for s in range(3) for v in ("Ex0", "Ex3", "Ex3_keep_state")]
-        + [("baseline_VTLA", 0), ("baseline_RDP", 0)])
+        + [(f"baseline_{v}", s) for s in range(3) for v in ("VTLA", "RDP")])
     evals = [j for j in jobs if j.kind == "eval"]
-    # x 3 seeds x 4 tasks: Ex0, Ex3, keep-state home, Ex0 grasped, keep-state grasped; once: VTLA, RDP, Ex3 grasped,
-    # Ex3 and keep-state with touch zeroed, grasped
-    assert len(evals) == len(set(evals)) == 5 * 3 * 4 + 2 * 4 + 4 + 4 + 4
+    # x 3 seeds x 4 tasks: Ex0, Ex3, keep-state home, Ex0 grasped, keep-state grasped, VTLA, RDP, Ex3 grasped, Ex3
+    # and keep-state with touch zeroed, grasped
+    assert len(evals) == len(set(evals)) == 10 * 3 * 4
     for i, job in enumerate(jobs):  # every cell after its model's training
         if job.kind == "eval":
             assert any(j.kind == "train" and (j.model, j.seed) == (job.model, job.seed) for j in jobs[:i])
@@ -186,10 +186,10 @@ def test_table1_writer_on_fake_results(tmp_path):
              ("VTLA", "stamp"): [1.0, 0.5, 0.25], ("Ex0", "unscrew_lid"): [1.0, 0.9, 0.25]}
     cells = fake_cells(TABLE1, rates, seeds=(0, 1, 2))
     cells[("Ex0", "unscrew_lid")] = cells[("Ex0", "unscrew_lid")][:1]  # a headline row with 1 of its 3 seeds so far
-    cells[("VTLA", "stamp")] = cells[("VTLA", "stamp")][:1]  # a row trained once
+    cells[("VTLA", "stamp")] = cells[("VTLA", "stamp")][:1]  # a baseline with 1 of its 3 seeds so far
     record = paper_report.aggregate(TABLE1, cells, {"episodes": 40, paper_report.SEEDS_KEY: [0, 1, 2]})
     rows = {r["key"]: r for r in record["rows"]}
-    assert (rows["Ex0"]["planned_seeds"], rows["VTLA"]["planned_seeds"]) == (3, 1)
+    assert (rows["Ex0"]["planned_seeds"], rows["VTLA"]["planned_seeds"], rows["pi0.5"]["planned_seeds"]) == (3, 3, 1)
     ex3 = rows["Ex3"]["tasks"]["stamp"]
     assert [s["ours"]["rate"] for s in ex3] == pytest.approx([1.0, 0.75, (20 + 21 + 22) / 120])
     assert ex3[1]["ours"]["seeds"] == 3 and ex3[2]["ours"]["seed_std"] == pytest.approx(np.std([20, 21, 22], ddof=1) / 40)
@@ -208,7 +208,7 @@ def test_table1_writer_on_fake_results(tmp_path):
     text = open(paths["doc"]).read()
     assert "<!-- paper:table1 -->" in text and "0.75 [" in text and "· 0.87" in text and "pending" in text
     assert "(1.00 scripted)" in text
-    assert text.count("(1 of 3 seeds)") == 3  # Ex0's unscrew_lid stages; VTLA (trained once) is not marked
+    assert text.count("(1 of 3 seeds)") == 3 + 2  # Ex0's unscrew_lid stages; VTLA's stamp and place (its grasp scripted)
     assert os.path.getsize(paths["figure"]) > 1000
     saved = json.load(open(paths["json"]))
     assert saved["rows"][2]["key"] == "Ex3" and len(saved["comparisons"]) == len(record["comparisons"])

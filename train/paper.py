@@ -8,7 +8,8 @@ One command does, in order, skipping every piece already done (a run cut off by 
 with the same command; a training stage resumes from its checkpoint):
   1. the demos of all six tasks (`train.main demos`) and the pretrained vanilla VLA (`train.main pretrain`, the
      recipe), unless `--demos` / `--pretrained` name existing ones;
-  2. every model of the table's rows, per training seed (`--seeds` for the headline rows Ex0 and Ex3, the first seed
+  2. every model of the table's rows, per training seed (`--seeds` for the headline rows, `Row.headline` in
+     train.paper_tables: every row of Tables 1 and 3, Ex0, Ex3 and Ex3 with touch zeroed in Table 2; the first seed
      for the others): `train.main finetune --variant V --seed S` from the pretrained weights on the demos of every
      task, into RUN/seed<S>/finetune_<V>; the baselines VTLA and RDP with `train.contact_phase.train_baseline` on the
      contact phase of Table 1's tasks, into RUN/seed<S>/baseline_<V>;
