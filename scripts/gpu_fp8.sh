@@ -22,7 +22,8 @@ set -uo pipefail
 T0=$(date +%s)
 source scripts/gpu_setup.sh || exit 1
 MODEL="${MODEL:-checkpoints/vanilla_sim_small}"; BUDGET="${BUDGET:-530}"; LOG="$OUT/log.txt"
-WORK="${WORK:-runs/gpu_fp8_work}"; mkdir -p "$WORK"
+WORK="${WORK:-runs/gpu_fp8_work}"; rm -rf "$WORK"; mkdir -p "$WORK"  # a fresh WORK: a warm machine keeps runs/, and
+# bundle.tgz must hold this call's files only
 bundle() { tar -czf "$OUT/bundle.tgz" -C "$WORK" . ; }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$LOG"
 left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
