@@ -26,9 +26,10 @@ EXPERT_ATTENTIONS = ("einsum", "dot_product", "cudnn", "pallas")
 SLOW_ATTENTIONS = ("einsum", "dot_product", "cudnn")  # the slow stream's self-attention (`attention.attend_tokens`)
 # The slow stream's transformer blocks' dense layers: "native" (the weights cast to `dtype`, dots in it), "fp8"
 # (weights and activations as e4m3 with per-tensor power-of-two scales, a dot of the e4m3 operands: one FP8 GEMM on
-# Hopper; `fp8`) or "fp8_static" (the same, the LayerNorm-fed layers' activation scales made once from the norm's
-# bound instead of a max |x| on every call).
-SLOW_GEMMS = ("native", "fp8", "fp8_static")
+# Hopper; `fp8`), "fp8_static" (the same, the LayerNorm-fed layers' activation scales made once from the norm's
+# bound instead of a max |x| on every call) or "fp8_bounded" (all four dense layers' activation scales made once, from
+# the bound the norms and weights put on each layer's input: no max |x| on any call).
+SLOW_GEMMS = ("native", "fp8", "fp8_static", "fp8_bounded")
 # The action expert's dense sub-layers: "jnp" (jnp ops, compiled by XLA) or "pallas" (`kernels.dense`:
 # LayerNorm + adaLN modulation + matmul, and matmul + gated residual, one kernel each; serving only).
 EXPERT_DENSES = ("jnp", "pallas")
@@ -260,8 +261,8 @@ class Compute:
     cache_layout: str = "token_major"  # the SlowCache's layout: one of CACHE_LAYOUTS
     slow_attention: str = "einsum"  # the slow stream's self-attention (vision tower and backbone): SLOW_ATTENTIONS;
     # "cudnn" is the fused (flash) kernel on the GPU, no [T, T] logits in memory (issue 16)
-    slow_gemm: str = "native"  # the slow stream's blocks' dense layers: one of SLOW_GEMMS; "fp8" and "fp8_static"
-    # read its params in their FP8 form (`serving_params`)
+    slow_gemm: str = "native"  # the slow stream's blocks' dense layers: one of SLOW_GEMMS; the "fp8" ones read its
+    # params in their FP8 forms (`serving_params`)
 
     def __post_init__(self):
         _check_field_types(self)

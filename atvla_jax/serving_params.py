@@ -11,7 +11,9 @@
   (`quantize.quantize_blocks`);
 - `Compute(slow_gemm="fp8")`: every dense weight of the slow stream's transformer blocks (vision tower and backbone)
   as e4m3 with a per-tensor scale (`fp8.quantize_blocks`); `"fp8_static"`: the same, and the LayerNorm-fed layers
-  (q/k/v, fc1) carry their activation's static scale (`x_scale`).
+  (q/k/v, fc1) carry their activation's static scale (`x_scale`, from their norm's bound); `"fp8_bounded"`: all four
+  dense layers of every block carry one (o's and fc2's from the bound the weights put on their inputs,
+  `fp8.block_input_bounds`). Which layers carry `x_scale` tells the three FP8 forms apart (`slow_block_form`).
 
 Only `params["expert"]` and, for `slow_gemm`, `params["slow"]` change; the other options of `Compute` read the
 checkpoint's params as they are. The transform is idempotent, and `check_form` (called when the expert is traced)
@@ -19,11 +21,18 @@ and `check_slow_form` (when the slow stream is) name a mismatch.
 """
 from __future__ import annotations
 
+from collections import Counter
+
 import jax.numpy as jnp
 
 from atvla_jax import fp8
 from atvla_jax.config import Compute
 from atvla_jax.quantize import BLOCK_DENSES, is_quantized, quantize_blocks
+
+# Compute.slow_gemm -> the form of the slow blocks' params it reads, in words
+SLOW_FORMS = {"native": "float", "fp8": "FP8, dynamic activation scales",
+              "fp8_static": "FP8, static activation scales of q/k/v and fc1",
+              "fp8_bounded": "FP8, static activation scales of all four dense layers"}
 
 
 def fuse_expert(expert: dict) -> dict:
@@ -35,13 +44,13 @@ def fuse_expert(expert: dict) -> dict:
     return {**expert, "blocks": blocks, "block_modulation": stacked}
 
 
-def fp8_slow(slow: dict, static: bool = False) -> dict:
+def fp8_slow(slow: dict, form: str = "fp8") -> dict:
     """The slow stream's params with its transformer blocks' dense weights (vision tower and backbone) in the FP8
-    form (`fp8.quantize_blocks`; `static`: with the LayerNorm-fed layers' static activation scales)."""
+    form `form` (a `Compute.slow_gemm`: which layers carry static activation scales, `fp8.quantize_blocks`)."""
     vision = dict(slow["vision"])
     if "vit" in vision:
-        vision["vit"] = fp8.quantize_blocks(vision["vit"], static)
-    return {**slow, "vision": vision, "backbone": fp8.quantize_blocks(slow["backbone"], static)}
+        vision["vit"] = fp8.quantize_blocks(vision["vit"], form)
+    return {**slow, "vision": vision, "backbone": fp8.quantize_blocks(slow["backbone"], form)}
 
 
 def serving_params(params: dict, compute: Compute) -> dict:
@@ -53,7 +62,7 @@ def serving_params(params: dict, compute: Compute) -> dict:
         expert = quantize_blocks(expert)
     params = {**params, "expert": expert}
     if compute.slow_gemm != "native":
-        params["slow"] = fp8_slow(params["slow"], static=compute.slow_gemm == "fp8_static")
+        params["slow"] = fp8_slow(params["slow"], compute.slow_gemm)
     return params
 
 
@@ -69,15 +78,24 @@ def check_form(expert: dict, compute: Compute) -> None:
                          "compute)")
 
 
+def slow_block_form(block: dict) -> str | None:
+    """The `Compute.slow_gemm` whose form a slow transformer block's params are in (None: none of them)."""
+    if not fp8.is_fp8(block["attn"]["qkv"]):
+        return "native"
+    static = fp8.static_layers(block)
+    return next((form for form, layers in fp8.STATIC_LAYERS.items() if layers == static), None)
+
+
 def check_slow_form(slow: dict, compute: Compute) -> None:
-    """Raise unless the slow stream's transformer blocks are in the form `compute.slow_gemm` reads (float, FP8, or
-    FP8 with static activation scales)."""
+    """Raise unless the slow stream's transformer blocks are in the form `compute.slow_gemm` reads (`SLOW_FORMS`),
+    naming the forms they are in."""
     blocks = slow["backbone"] + slow["vision"].get("vit", [])
-    want, static = compute.slow_gemm != "native", compute.slow_gemm == "fp8_static"
-    qkvs = [block["attn"]["qkv"] for block in blocks]
-    wrong = sum(fp8.is_fp8(q) != want or (want and fp8.is_static(q) != static) for q in qkvs)
+    found = Counter(slow_block_form(block) for block in blocks)
+    wrong = sum(n for form, n in found.items() if form != compute.slow_gemm)
     if wrong:
-        form = "float" if not want else "FP8, static activation scales" if static else "FP8, dynamic activation scales"
+        forms = ", ".join(f"{n} in that of slow_gemm={form!r} ({SLOW_FORMS[form]})" if form
+                          else f"{n} in no form serving_params makes" for form, n in found.items()
+                          if form != compute.slow_gemm)
         raise ValueError(f"{wrong} of the slow stream's {len(blocks)} transformer blocks are not in the form "
-                         f"slow_gemm={compute.slow_gemm!r} reads ({form}): make its "
-                         "params with serving_params.serving_params(params, compute)")
+                         f"slow_gemm={compute.slow_gemm!r} reads ({SLOW_FORMS[compute.slow_gemm]}) but {forms}: make "
+                         "its params with serving_params.serving_params(params, compute)")

@@ -5,7 +5,8 @@
                                     [--unroll-steps] [--attention-impl einsum|dot_product|cudnn|pallas]
                                     [--expert-kernels jnp|pallas] [--fuse-expert] [--expert-weights float|int8]
                                     [--euler-steps N] [--cache-layout token_major|head_major]
-                                    [--slow-attention einsum|dot_product|cudnn] [--slow-gemm native|fp8|fp8_static]
+                                    [--slow-attention einsum|dot_product|cudnn]
+                                    [--slow-gemm native|fp8|fp8_static|fp8_bounded]
 
 slow = `policy.slow_stream`, fast = `policy.fast_stream` on a cached SlowCache, apply = `policy.policy_apply`
 (both streams in one program, the 1:1 path). The last nine flags are `config.Compute`'s fields
@@ -71,7 +72,9 @@ def parse_args(argv=None):
     p.add_argument("--slow-gemm", default="native", choices=SLOW_GEMMS,
                    help="Compute.slow_gemm: fp8 = the slow stream's blocks' dense layers as FP8 GEMMs (e4m3 weights "
                         "and activations, per-tensor scales: Hopper's FP8 tensor cores; issue 16); fp8_static = the "
-                        "same, the LayerNorm-fed layers' activation scales static (from the norm's bound)")
+                        "same, the LayerNorm-fed layers' activation scales static (from the norm's bound); "
+                        "fp8_bounded = all four layers' activation scales static (from the bound the norms and "
+                        "weights put on each input)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="also trace N calls of the slow and of the fast stream with jax.profiler and summarise their "
                         "kernels (bench.trace_summary; 0: off)")

@@ -46,10 +46,13 @@ OPTIONS = {
     "bf16 slow cudnn + fp8": {"dtype": "bfloat16", "slow_attention": "cudnn", "slow_gemm": "fp8"},
     "bf16 slow fp8 static": {"dtype": "bfloat16", "slow_gemm": "fp8_static"},
     "bf16 slow cudnn + fp8 static": {"dtype": "bfloat16", "slow_attention": "cudnn", "slow_gemm": "fp8_static"},
+    "bf16 slow fp8 bounded": {"dtype": "bfloat16", "slow_gemm": "fp8_bounded"},
+    "bf16 slow cudnn + fp8 bounded": {"dtype": "bfloat16", "slow_attention": "cudnn", "slow_gemm": "fp8_bounded"},
 }
 REFERENCES = ("f32", "bf16")
 # cuDNN's fused attention: no CPU kernel
-GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8", "bf16 slow cudnn + fp8 static")
+GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8", "bf16 slow cudnn + fp8 static",
+            "bf16 slow cudnn + fp8 bounded")
 EXECUTED = 4  # chunk steps a closed-loop eval executes by default (train.main --exec-steps)
 
 
