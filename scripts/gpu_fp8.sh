@@ -4,10 +4,10 @@
 #  1. whether XLA emitted FP8 GEMMs: go1's slow stream (bf16, head-major cache; fp8, fp8_static, native) compiled
 #     from abstract params, the custom calls of its optimized HLO counted (`__cublas$lt$matmul$f8`) with the Triton
 #     GEMM fusions whose dot reads e4m3 operands (`triton_f8_gemms`): 192 FP8 GEMMs in all if every dense layer of
-#     the 24 ViT + 24 backbone blocks is one, 4 each (H200, 2026-12-24: 96 + 96) -> hlo_fp8.json, both FP8 programs'
-#     optimized HLO -> slow_fp8.hlo.txt.gz, slow_fp8_static.hlo.txt.gz;
+#     the 24 ViT + 24 backbone blocks is one, 4 each (H200, 2026-12-24: 96 + 96) -> hlo_fp8.json, the FP8 programs'
+#     optimized HLO -> slow_fp8_bounded.hlo.txt.gz, slow_fp8_static.hlo.txt.gz, slow_fp8.hlo.txt.gz;
 #  2. at the same time (nothing is timed yet): the action error of "bf16 slow fp8", "bf16 slow cudnn + fp8" and their
-#     "fp8 static" twins (Compute(slow_gemm="fp8_static")) against the f32 and bf16 references on the same noise,
+#     "fp8 static" and "fp8 bounded" twins (Compute(slow_gemm="fp8_static" | "fp8_bounded")) against the f32 and bf16 references on the same noise,
 #     go1 at random weights (atvla_jax.bench.serving_accuracy) and the shipped sim checkpoint MODEL
 #     (train.serving_accuracy) -> acc_go1.json, acc_sim_small.json;
 #  3. then, on the idle card: serve_bench go1 bf16 b1 with the slow-attention rows' flags (1 Euler step, head-major,
@@ -15,8 +15,8 @@
 #     fp8:cudnn native:einsum"), one after the other; a run that would start with less than SB_MIN s of BUDGET left is
 #     skipped (logged) -> sb_<gemm>_<attention>.json.
 # ACC ("go1 sim_small"; "" skips 2), SERVE ("" skips 3), BUDGET (530 s from the start), HLO_T / ACC_T / SB_T (the
-# stages' time boxes). $OUT holds 5 files (a call brings back 8): log.txt (every stage's lines), hlo_fp8.json,
-# the two HLO files, and bundle.tgz (the JSONs and logs of stages 2 and 3, made in WORK and re-packed after each
+# stages' time boxes). $OUT holds 6 files (a call brings back 8): log.txt (every stage's lines), hlo_fp8.json,
+# the three HLO files, and bundle.tgz (the JSONs and logs of stages 2 and 3, made in WORK and re-packed after each
 # stage, so a call cut by its time box still brings back what finished).
 set -uo pipefail
 T0=$(date +%s)
@@ -38,7 +38,7 @@ from atvla_jax.serving_params import serving_params
 
 out, cfg, counts = sys.argv[1], config.get("go1"), {}
 obs = observations.select_slow(random_obs(cfg, 1, 0))
-for gemm in ("fp8", "fp8_static", "native"):
+for gemm in ("fp8_bounded", "fp8_static", "fp8", "native"):
     t0 = time.perf_counter()
     compute = config.Compute(dtype="bfloat16", euler_steps=1, cache_layout="head_major", slow_gemm=gemm)
     params = jax.eval_shape(lambda k: serving_params(policy.cast_params(policy.init(k, cfg), jnp.bfloat16), compute),
@@ -56,7 +56,8 @@ for gemm in ("fp8", "fp8_static", "native"):
         with gzip.open(f"{out}/slow_{gemm}.hlo.txt.gz", "wt") as fh:
             fh.write(text)
 PY
-ACC="${ACC-go1 sim_small}"; OPTS=("bf16 slow fp8" "bf16 slow cudnn + fp8" "bf16 slow fp8 static" "bf16 slow cudnn + fp8 static")
+ACC="${ACC-go1 sim_small}"; OPTS=("bf16 slow fp8" "bf16 slow cudnn + fp8" "bf16 slow fp8 static" "bf16 slow cudnn + fp8 static"
+  "bf16 slow fp8 bounded" "bf16 slow cudnn + fp8 bounded")
 [[ " $ACC " != *" go1 "* ]] || timeout "${ACC_T:-240}" python3 -m atvla_jax.bench.serving_accuracy --config go1 \
   --device gpu --obs 16 --batch 8 --options "${OPTS[@]}" --json "$WORK/acc_go1.json" > "$WORK/acc_go1.log" 2>&1 &
 [[ " $ACC " != *" sim_small "* ]] || timeout "${ACC_T:-240}" python3 -m train.serving_accuracy --model "$MODEL" \
