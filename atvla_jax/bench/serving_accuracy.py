@@ -51,8 +51,7 @@ OPTIONS = {
 }
 REFERENCES = ("f32", "bf16")
 # cuDNN's fused attention: no CPU kernel
-GPU_ONLY = ("bf16 slow cudnn", "bf16 slow cudnn + fp8", "bf16 slow cudnn + fp8 static",
-            "bf16 slow cudnn + fp8 bounded")
+GPU_ONLY = tuple(name for name, fields in OPTIONS.items() if fields.get("slow_attention") == "cudnn")
 EXECUTED = 4  # chunk steps a closed-loop eval executes by default (train.main --exec-steps)
 
 
